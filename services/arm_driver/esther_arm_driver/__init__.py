@@ -1,0 +1,1 @@
+"""ESTHER arm_driver service."""

@@ -1,0 +1,1 @@
+"""ESTHER base_driver service."""

@@ -1,0 +1,1 @@
+"""ESTHER camera_rig service."""

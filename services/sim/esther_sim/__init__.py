@@ -1,0 +1,1 @@
+"""ESTHER sim service."""

@@ -1,0 +1,3 @@
+from esther_stack.cli import main
+
+main()

@@ -1,0 +1,94 @@
+"""The ``esther`` command: operations, calibration, simulation and benchmarks."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(
+    name="esther",
+    help=(
+        "ESTHER: an autonomous wheelchair tennis robot.\n\n"
+        "Run a service (service, router); operate the robot (status, mode, estop, doctor); "
+        "calibrate rigs (calibrate); simulate (sim); record and replay (record, play, detect, "
+        "replay); measure (bench)."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+bench_app = typer.Typer(help="Benchmarks: each prints its figures and writes them as JSON.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+
+def fail(msg: str, code: int = 2) -> typer.Exit:
+    """Print a one-line error and return the Exit to raise."""
+    typer.echo(f"error: {msg}", err=True)
+    return typer.Exit(code)
+
+
+@app.command(context_settings={"allow_extra_args": False})
+def service(
+    name: Annotated[str, typer.Argument(help="service to run: " + ", ".join(sorted(__import__(
+        "esther_shared.runtime", fromlist=["services"]).services())))],
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="settings file (YAML or JSON)")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="override a setting: KEY=VALUE (repeatable)")] = None,
+) -> None:
+    """Run one service alone over zenoh, until Ctrl-C or SIGTERM."""
+    from esther_shared import runtime
+    from esther_shared.config import ConfigError, load_settings
+    from esther_shared.logs import setup_logging
+
+    try:
+        cls = runtime.load_node_class(name)
+        settings = load_settings(cls.settings_model, config, set_ or [])
+    except (ConfigError, KeyError, TypeError) as exc:
+        raise fail(str(exc).strip('"')) from None
+    setup_logging(cls.service, settings.instance, settings.log_level)
+    raise typer.Exit(runtime.run(cls, settings))
+
+
+@app.command()
+def router(
+    listen: Annotated[list[str] | None, typer.Option("--listen", help="endpoint, e.g. tcp/0.0.0.0:7447")] = None,
+) -> None:
+    """Run a zenoh router in this process (local and simulated runs)."""
+    import signal
+    import threading
+
+    from esther_shared.bus.settings import RouterSettings
+    from esther_shared.bus.zenoh_bus import Router
+
+    settings = RouterSettings(listen=listen) if listen else RouterSettings()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        r = Router(settings)
+    except Exception as exc:
+        raise fail(f"cannot start the router on {settings.listen}: {exc}") from None
+    typer.echo(f"router listening on {', '.join(settings.listen)}", err=True)
+    with r:
+        while not stop.wait(0.5):
+            pass
+
+
+def _register() -> None:
+    """Commands defined in their own modules add themselves to ``app`` and ``bench_app``."""
+    from esther_stack.commands import COMMAND_MODULES
+
+    for mod in COMMAND_MODULES:
+        __import__(f"esther_stack.commands.{mod}")
+
+
+_register()
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)

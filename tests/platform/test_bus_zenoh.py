@@ -1,0 +1,102 @@
+"""The zenoh bus between separate processes through the in-process router."""
+
+from __future__ import annotations
+
+import json
+import random
+import threading
+
+import pytest
+from factories import examples
+from zenoh_helpers import client, router, spawn_echo, wait_for
+
+from esther_shared import schemas as s
+from esther_shared.keys import Keys, Service, Topic
+
+K = Keys()
+DET = next(m for m in examples() if isinstance(m, s.BallDetection))
+ASK = Service(f"{K.root}/test/ask", s.ModeRequest, s.ModeReply)
+ECHO = Topic(f"{K.root}/test/echo", s.HitPlane)
+
+
+@pytest.fixture
+def echo_stack():
+    with router() as endpoint:
+        proc = spawn_echo(endpoint)
+        try:
+            with client(endpoint) as bus:
+                assert wait_for(lambda: bool(bus.alive_now(K.alive("echo", "0"))), 20.0), "echo never came up"
+                yield bus, proc
+        finally:
+            proc.terminate()
+            proc.wait(10)
+
+
+def test_pub_sub_query_and_liveliness_between_processes(echo_stack) -> None:
+    bus, proc = echo_stack
+    got: list[s.HitPlane] = []
+    bus.subscribe(ECHO, lambda m, k: got.append(m))
+    pub = bus.publisher(K.detection("rig3"))
+    assert wait_for(lambda: (pub.put(DET), len(got) > 0)[1], 10.0)
+    assert got[0].stamp == DET.stamp and got[0].plane_x == DET.position[0]
+
+    replies = bus.query(ASK, s.ModeRequest(stamp=1.0, mode=s.RobotMode.IDLE, requester="ops"), timeout_s=5.0)
+    assert [r.accepted for r in replies] == [True]
+    replies = bus.query(ASK, s.ModeRequest(stamp=1.0, mode=s.RobotMode.AUTONOMOUS, requester="rig1"), 5.0)
+    assert [r.accepted for r in replies] == [False]
+
+    changes: list[tuple[str, bool]] = []
+    bus.watch_alive(K.all_alive, lambda key, alive: changes.append((key, alive)))
+    assert wait_for(lambda: (K.alive("echo", "0"), True) in changes, 5.0)
+    proc.kill()  # a killed service's token goes at once
+    assert wait_for(lambda: (K.alive("echo", "0"), False) in changes, 5.0)
+
+
+def test_graceful_shutdown_on_sigterm(echo_stack) -> None:
+    bus, proc = echo_stack
+    proc.terminate()
+    assert proc.wait(10) == 0
+    assert wait_for(lambda: not bus.alive_now(K.alive("echo", "0")), 5.0)
+
+
+def _malformed(rng: random.Random) -> bytes:
+    base = json.loads(s.encode(DET))
+    kind = rng.randrange(6)
+    if kind == 0:
+        return bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 200)))
+    if kind == 1:
+        base["position"] = [rng.choice([float("nan"), float("inf"), "a", None]), 0, 0]
+    elif kind == 2:
+        base.pop(rng.choice(["rig_id", "stamp", "position", "covariance", "seq"]))
+    elif kind == 3:
+        base["covariance"] = [[rng.uniform(-1, 1) for _ in range(3)] for _ in range(rng.choice([2, 3, 4]))]
+        base["covariance"][0][1] = 5.0
+    elif kind == 4:
+        base["schema_version"] = rng.choice([0, 2, 3.5, "1"])
+    else:
+        return json.dumps(base).encode()[: rng.randrange(1, 100)]
+    return json.dumps(base, allow_nan=True).encode()
+
+
+def test_ten_thousand_malformed_payloads_are_counted_and_never_crash(echo_stack) -> None:
+    bus, proc = echo_stack
+    latest: list[s.ServiceStats] = []
+    bus.subscribe(K.stats("echo", "0"), lambda m, k: latest.append(m))
+    echoes = threading.Event()
+    bus.subscribe(ECHO, lambda m, k: echoes.set())
+    rng = random.Random(4)
+    key = K.detection("rig9").key
+    n = 10_000
+    for _ in range(n):
+        bus.publish_raw(key, _malformed(rng))
+
+    def rejected() -> int:
+        if not latest:
+            return -1
+        return sum(t.rejected for t in latest[-1].topics if t.key == key)
+
+    assert wait_for(lambda: rejected() == n, 30.0), f"rejected {rejected()} of {n}"
+    assert proc.poll() is None  # still running
+    assert not echoes.is_set()  # nothing malformed was passed on
+    bus.publisher(K.detection("rig9")).put(DET)  # and it still works
+    assert echoes.wait(5.0)
