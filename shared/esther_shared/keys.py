@@ -169,6 +169,31 @@ class Keys:
     def sim_arm_feedback(self) -> Topic[s.ArmFeedback]:
         return Topic(f"{self.root}/sim/arm/feedback", s.ArmFeedback)
 
+    def catalogue(self) -> list[Topic[BaseModel]]:
+        """Every topic of the robot, with ``*`` for rig ids, services and instances."""
+        out: list[Topic[BaseModel]] = []
+        for name in dir(self):
+            if name.startswith("_") or name in ("all_detections", "all_health", "all_stats"):
+                continue
+            attr = getattr(type(self), name, None)
+            if isinstance(attr, property):
+                value = getattr(self, name)
+                if isinstance(value, Topic):
+                    out.append(value)
+        out.append(self.all_detections)  # type: ignore[arg-type]
+        out.append(Topic(f"{self.root}/health/*/*", s.Health))
+        out.append(Topic(f"{self.root}/stats/*/*", s.ServiceStats))
+        return sorted(out, key=lambda t: t.key)
+
+    def model_for(self, key: str) -> type[BaseModel] | None:
+        """The message model of a concrete key, or None if the key is not one of ours."""
+        from esther_shared.bus.core import key_matches
+
+        for topic in self.catalogue():
+            if key_matches(topic.key, key):
+                return topic.model
+        return None
+
     def parse_alive(self, key: str) -> tuple[str, str] | None:
         """(service, instance) from a liveliness key, or None if it is not one of ours."""
         prefix = f"{self.root}/alive/"

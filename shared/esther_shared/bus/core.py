@@ -289,6 +289,10 @@ class Bus(ABC):
 
         return Subscription(close)
 
+    def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Subscription:
+        """Payloads as bytes, on the transport's thread: for recorders and relays only (keep it tiny)."""
+        return self._declare_subscriber(key_expr, callback)
+
     def deliver(
         self, topic: Topic[T], key: str, payload: bytes, arrival: float, callback: Callable[[T, str], None]
     ) -> None:
