@@ -6,14 +6,18 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from esther_stack.cli import app, fail
 
+if TYPE_CHECKING:
+    from esther_shared.bus.zenoh_bus import ZenohBus
+    from esther_shared.scheduler import ThreadScheduler
 
-def _bus(connect: str, robot: str):  # type: ignore[no-untyped-def]
+
+def _bus(connect: str, robot: str) -> tuple[ZenohBus, ThreadScheduler]:
     from esther_shared.bus.settings import BusSettings
     from esther_shared.bus.zenoh_bus import ZenohBus
     from esther_shared.scheduler import ThreadScheduler
