@@ -1,0 +1,214 @@
+"""Simulated backend of the microcontroller link: the real firmware logic, run in-process.
+
+The firmware (services/base_driver/firmware/esther_fw.py) is loaded from the source tree and
+stepped on the node's scheduler at its loop rate. Its three ports are simulated:
+- host port: byte queues to and from this link (the same frames as over the serial cable);
+- ODrive port: a simulated ODrive that parses the firmware's ASCII lines, publishes each pair of
+  velocity setpoints as ``ChairMotorCommand`` on ``sim_chair_motor`` for the world's chair and
+  answers encoder reads from the latest ``EncoderSample`` on ``sim_chair_encoders``;
+- RC receiver: pulse widths from the settings (switch position, E-stop, sticks), changeable at run time.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from collections import deque
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from esther_base_driver.link import LinkError, McuLink
+from esther_shared import schemas as s
+from esther_shared.bus.core import Bus, Subscription
+from esther_shared.clock import Clock
+from esther_shared.keys import Keys
+from esther_shared.scheduler import Scheduler, Timer
+
+FIRMWARE_FILE = Path(__file__).resolve().parents[1] / "firmware" / "esther_fw.py"
+
+# Pulse widths of a standard RC transmitter, us (see the README's "RC receiver" table).
+SWITCH_US = {"idle": 1000, "manual": 1500, "autonomous": 2000}
+ESTOP_US = {False: 1000, True: 2000}
+
+
+def load_firmware(path: Path = FIRMWARE_FILE) -> ModuleType:
+    """Import the firmware's logic module from its file (it is not a package of the host)."""
+    name = "esther_fw"
+    mod = sys.modules.get(name)
+    if mod is not None and getattr(mod, "__file__", None) == str(path):
+        return mod
+    if not path.exists():
+        raise LinkError(f"firmware source not found at {path} (the simulated MCU runs it from the source tree)")
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise LinkError(f"cannot load firmware from {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class SimMcuSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    type: Literal["sim"] = "sim"
+    # Where the simulated operator leaves the RC mode switch (after flipping it through idle at boot,
+    # which the firmware requires before anything moves).
+    rc_switch: Literal["idle", "manual", "autonomous"] = "autonomous"
+    rc_estop: bool = False
+    rc_connected: bool = True
+    rc_throttle_us: int = Field(default=1500, ge=800, le=2200)
+    rc_steer_us: int = Field(default=1500, ge=800, le=2200)
+    # How long the simulated operator holds the switch at idle after boot.
+    rc_boot_idle_ms: float = Field(default=20.0, ge=0.0)
+    # The firmware's defaults (esther_fw.Config) unless set here.
+    watchdog_timeout_ms: int = Field(default=200, gt=0, le=5000)
+    loop_rate_hz: float = Field(default=250.0, gt=0.0, le=2000.0)
+
+
+class SimRc:
+    """A receiver whose pulse widths come from a switch position, an E-stop switch and two sticks."""
+
+    def __init__(self, settings: SimMcuSettings, clock: Clock) -> None:
+        self.switch = settings.rc_switch
+        self.estop = settings.rc_estop
+        self.connected = settings.rc_connected
+        self.throttle_us = settings.rc_throttle_us
+        self.steer_us = settings.rc_steer_us
+        self._clock = clock
+        self._idle_until = clock.now() + settings.rc_boot_idle_ms / 1e3
+
+    def widths(self) -> list[int | None]:
+        if not self.connected:
+            return [None, None, None, None]
+        switch = "idle" if self._clock.now() < self._idle_until else self.switch
+        return [self.steer_us, self.throttle_us, SWITCH_US[switch], ESTOP_US[self.estop]]
+
+
+class SimOdrive:
+    """An ODrive's ASCII protocol on top of the simulated chair (one motor command per velocity pair)."""
+
+    def __init__(self, publish: Any, clock: Clock) -> None:
+        self._publish = publish
+        self._clock = clock
+        self.setpoint = [0.0, 0.0]
+        self.state = [1, 1]  # AXIS_STATE_IDLE until the firmware asks for closed loop
+        self.counts = [0, 0]
+        self._line = bytearray()
+        self._replies: deque[bytes] = deque()
+        self.lines = 0
+
+    def write(self, data: bytes) -> None:
+        for b in data:
+            if b == 0x0A:
+                self._handle(bytes(self._line).decode(errors="replace").split())
+                self._line.clear()
+            else:
+                self._line.append(b)
+
+    def readline(self) -> bytes | None:
+        return self._replies.popleft() if self._replies else None
+
+    def _handle(self, words: list[str]) -> None:
+        self.lines += 1
+        try:
+            if len(words) == 3 and words[0] == "v":
+                axis = int(words[1])
+                value = float(words[2])
+                if axis in (0, 1) and math.isfinite(value):
+                    self.setpoint[axis] = value
+                if axis == 1:
+                    self._emit()
+            elif len(words) == 3 and words[0] == "w" and words[1].endswith(".requested_state"):
+                axis = int(words[1][4])
+                self.state[axis] = int(words[2])
+            elif len(words) == 2 and words[0] == "r" and words[1].endswith(".encoder.shadow_count"):
+                axis = int(words[1][4])
+                self._replies.append(b"%d\r\n" % self.counts[axis])
+        except (ValueError, IndexError):
+            return  # a real ODrive ignores what it cannot parse
+
+    def _emit(self) -> None:
+        # An axis in AXIS_STATE_IDLE is de-energized: the simulated chair gets no drive from it.
+        left = self.setpoint[0] if self.state[0] == 8 else 0.0
+        right = self.setpoint[1] if self.state[1] == 8 else 0.0
+        self._publish(s.ChairMotorCommand(stamp=self._clock.now(), left_turns_s=left, right_turns_s=right))
+
+
+class SimMcuLink(McuLink):
+    """The microcontroller link of the simulated court."""
+
+    def __init__(self, settings: SimMcuSettings, bus: Bus, scheduler: Scheduler, clock: Clock, keys: Keys) -> None:
+        super().__init__()
+        self.settings = settings
+        self._bus = bus
+        self._scheduler = scheduler
+        self._clock = clock
+        self._keys = keys
+        self._to_mcu = bytearray()
+        self._to_host = bytearray()
+        self._timer: Timer | None = None
+        self._sub: Subscription | None = None
+        self.firmware: Any = None
+        self.rc = SimRc(settings, clock)
+        self.odrive: SimOdrive | None = None
+
+    # the firmware's host port
+    def _fw_read(self) -> bytes:
+        data = bytes(self._to_mcu)
+        self._to_mcu.clear()
+        return data
+
+    def _fw_write(self, data: bytes) -> None:
+        self._to_host.extend(data)
+
+    def connect(self) -> None:
+        fw = load_firmware()
+        pub = self._bus.publisher(self._keys.sim_chair_motor)
+        self.odrive = SimOdrive(pub.put, self._clock)
+        host = _Port(self._fw_read, self._fw_write)
+        period_us = round(1e6 / self.settings.loop_rate_hz)
+        cfg = fw.Config(watchdog_timeout_ms=self.settings.watchdog_timeout_ms, loop_period_us=period_us)
+        self.firmware = fw.Firmware(host, self.odrive, self.rc, cfg)
+        self._sub = self._bus.subscribe(self._keys.sim_chair_encoders, self._on_encoders, latest_only=True)
+        self._timer = self._scheduler.call_every(1.0 / self.settings.loop_rate_hz, self._step)
+
+    def _on_encoders(self, msg: s.EncoderSample, key: str) -> None:
+        if self.odrive is not None:
+            self.odrive.counts = [msg.left_counts, msg.right_counts]
+
+    def _step(self) -> None:
+        if self.firmware is not None:
+            self.firmware.step(round(self._clock.now() * 1e6))
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self._sub is not None:
+            self._sub.close()
+            self._sub = None
+        if self.odrive is not None:  # power off: the ODrive stops the motors
+            self.odrive.setpoint = [0.0, 0.0]
+            self.odrive._emit()
+        self.firmware = None
+
+    def _write(self, data: bytes) -> None:
+        if self.firmware is None:
+            raise LinkError("simulated MCU not connected")
+        self._to_mcu.extend(data)
+
+    def _read(self) -> bytes:
+        data = bytes(self._to_host)
+        self._to_host.clear()
+        return data
+
+
+class _Port:
+    def __init__(self, read: Any, write: Any) -> None:
+        self.read = read
+        self.write = write
