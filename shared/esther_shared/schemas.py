@@ -422,6 +422,9 @@ class TrialEvent(Message):
     velocity: Vec3
     spin: Vec3 = (0.0, 0.0, 0.0)
     outcome: TrialOutcome | None = None
+    chair_moved_m: NonNeg | None = Field(
+        default=None, description="outcome: distance from the chair's pose at launch to its pose at contact or miss"
+    )
     detail: str = Field(default="", max_length=200)
 
 
