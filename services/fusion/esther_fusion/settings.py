@@ -1,0 +1,92 @@
+"""The fusion's settings (one model, extending ServiceSettings) and their translation to the core."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from esther_fusion.dynamics import BallModel
+from esther_fusion.ekf import NoiseModel
+from esther_fusion.tracker import CHI2_3_999, Limits, TrackerConfig
+from esther_shared.node import ServiceSettings
+
+_D = BallModel()
+_N = NoiseModel()
+_T = TrackerConfig()
+
+
+class ModelSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    # Defaults: REFERENCE.md values (C_d 0.507 free flight, ITF ball, C_L ~ S/(1+2S)); see dynamics.py.
+    k_drag_per_m: float = Field(default=_D.k_drag, gt=0.0, lt=0.1)
+    k_lift: float = Field(default=_D.k_lift, ge=0.0, lt=0.01)
+    radius_m: float = Field(default=_D.radius, gt=0.02, lt=0.05)
+    restitution: float = Field(default=_D.restitution, gt=0.0, le=1.0)
+    restitution_std: float = Field(default=_D.restitution_std, ge=0.0, le=0.5)
+    friction_a: float = Field(default=_D.friction_a, ge=0.0, le=1.0)
+    friction_a_std: float = Field(default=_D.friction_a_std, ge=0.0, le=0.5)
+    friction_b: float = Field(default=_D.friction_b, ge=0.0, le=1.0)
+    friction_b_std: float = Field(default=_D.friction_b_std, ge=0.0, le=0.5)
+    spin_after_bounce_std_radps: float = Field(default=_D.spin_after_bounce_std, ge=0.0, le=500.0)
+    # White acceleration noise: covers the drag and lift laws' error (~5% of 1.3 m/s^2 over 1 s).
+    accel_psd_m2_s3: float = Field(default=_N.accel_psd, gt=0.0, le=100.0)
+    spin_psd_rad2_s3: float = Field(default=_N.spin_psd, ge=0.0, le=1e5)
+    max_step_s: float = Field(default=_N.max_step_s, gt=0.0, le=0.1)
+
+    def ball_model(self) -> BallModel:
+        return BallModel(
+            k_drag=self.k_drag_per_m, k_lift=self.k_lift, radius=self.radius_m,
+            restitution=self.restitution, restitution_std=self.restitution_std,
+            friction_a=self.friction_a, friction_a_std=self.friction_a_std,
+            friction_b=self.friction_b, friction_b_std=self.friction_b_std,
+            spin_after_bounce_std=self.spin_after_bounce_std_radps,
+        )
+
+    def noise_model(self) -> NoiseModel:
+        return NoiseModel(accel_psd=self.accel_psd_m2_s3, spin_psd=self.spin_psd_rad2_s3, max_step_s=self.max_step_s)
+
+
+class TrackSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    gate_nis: float = Field(default=CHI2_3_999, gt=0.0, description="chi-square 3 dof at 0.999")
+    init_count: int = Field(default=_T.init_count, ge=3, le=20)
+    init_window_s: float = Field(default=_T.init_window_s, gt=0.0, le=1.0)
+    init_chi2_per_dof: float = Field(default=_T.init_chi2_per_dof, gt=0.0)
+    init_spin_std_radps: float = Field(default=_T.init_spin_std_radps, ge=0.0)
+    init_rifle_spin_std_radps: float = Field(default=_T.init_rifle_spin_std_radps, ge=0.0)
+    gap_s: float = Field(default=_T.gap_s, gt=0.0, le=5.0)
+    # Rigs on Wi-Fi arrive 40-100 ms late; 0.6 s leaves room for a stalled link.
+    history_s: float = Field(default=_T.history_s, ge=0.5, le=5.0)
+    min_detections_confident: int = Field(default=_T.min_detections_confident, ge=1)
+    confident_point_std_m: float = Field(default=_T.confident_point_std_m, gt=0.0)
+    confident_time_std_s: float = Field(default=_T.confident_time_std_s, gt=0.0)
+
+    def tracker_config(self) -> TrackerConfig:
+        return TrackerConfig(
+            gate_nis=self.gate_nis, init_count=self.init_count, init_window_s=self.init_window_s,
+            init_chi2_per_dof=self.init_chi2_per_dof, init_spin_std_radps=self.init_spin_std_radps,
+            init_rifle_spin_std_radps=self.init_rifle_spin_std_radps, gap_s=self.gap_s,
+            history_s=self.history_s, min_detections_confident=self.min_detections_confident,
+            confident_point_std_m=self.confident_point_std_m, confident_time_std_s=self.confident_time_std_s,
+        )
+
+
+class FusionSettings(ServiceSettings):
+    # The paper's 100 Hz: the strategizer replans at this rate until a few ms before contact.
+    output_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
+    # Until the strategizer sets one: the plane through a chair at the baseline, arm reaching 0.5 m.
+    plane_x_m: float = Field(default=0.5, ge=-10.0, le=25.0)
+    # A detection stamped this far after the node's clock comes from a broken rig clock.
+    max_future_s: float = Field(default=0.5, gt=0.0, le=10.0)
+    # Samples of the predicted path in each prediction (schema: at most 400).
+    trajectory_step_s: float = Field(default=0.05, gt=0.0, le=1.0)
+    horizon_s: float = Field(default=4.0, gt=0.0, le=20.0)
+    model: ModelSettings = Field(default_factory=ModelSettings)
+    track: TrackSettings = Field(default_factory=TrackSettings)
+    limits_x_m: tuple[float, float] = Limits().x_range_m
+    limits_y_m: tuple[float, float] = Limits().y_range_m
+    limits_z_m: tuple[float, float] = Limits().z_range_m
+
+    def limits(self) -> Limits:
+        return Limits(x_range_m=self.limits_x_m, y_range_m=self.limits_y_m, z_range_m=self.limits_z_m)

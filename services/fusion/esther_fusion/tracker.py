@@ -1,0 +1,365 @@
+"""Track management around the EKF, and the history that absorbs late and out-of-order fixes.
+
+:class:`TrackState` is everything that fusing a fix can change (the track, the fixes waiting to
+start one, the counters of what was fused or gated). It is copied before every fix, so a late fix
+rewinds to the copy taken before the first fix it precedes and replays from there: the result is
+the one in-order arrival would have given, by construction.
+
+:class:`Fusion` is the stateful wrapper a node (or ``esther replay``, or a benchmark) drives:
+``ingest(fix)`` for each detection as it arrives, ``state_at(t)`` and ``predict_plane(t, x)`` to
+read it.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from esther_fusion.dynamics import F64, N_STATE, BallModel
+from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, predict, rollout, update
+
+# chi-square 3 dof, 0.999: a true fix is gated out once in a thousand.
+CHI2_3_999 = 16.27
+
+
+@dataclass(frozen=True)
+class Fix:
+    """One rig's detection as the core sees it (world frame)."""
+
+    rig_id: str
+    seq: int
+    stamp: float
+    z: F64  # (3,) position, m
+    R: F64  # (3, 3) covariance, m^2
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    gate_nis: float = CHI2_3_999
+    init_count: int = 4  # fixes that start a track: 4 fixes give 12 numbers for 6 unknowns
+    init_window_s: float = 0.2  # they must span at most this (5 frames of one 25 Hz rig)
+    init_chi2_per_dof: float = 4.0  # mean squared normalised residual of the start-up fit
+    init_min_speed_mps: float = 1.0  # a ball at rest or rolling is not a flight
+    init_max_speed_mps: float = 70.0  # faster than any serve: an association of unrelated blobs
+    init_spin_std_radps: float = 100.0  # prior on spin across the flight: flat to 25 rev/s top/slice
+    init_rifle_spin_std_radps: float = 20.0  # about the flight direction: strokes barely make it
+    init_pos_inflate: float = 2.0  # the fit ignores the change of drag in its window
+    gap_s: float = 0.3  # no fused fix for this long: the ball is lost
+    history_s: float = 0.6  # late fixes up to this much older than the newest are replayed
+    min_detections_confident: int = 8
+    confident_point_std_m: float = 0.06  # 3 sigma of the worst direction inside the 0.20 m head
+    confident_time_std_s: float = 0.05
+
+
+@dataclass
+class Counters:
+    fused: int = 0
+    gated: int = 0  # inconsistent with the track (outliers): rejected
+    tracks_started: int = 0
+    tracks_lost: int = 0  # ended by a gap
+    contacts: int = 0  # a consistent new flight replaced the track (racket contact, new ball)
+
+
+@dataclass
+class Track:
+    g: Gaussian
+    t: float
+    flight_id: int
+    detections: int
+    bounced: bool
+    last_fused: float
+    rejects_in_row: int = 0
+
+    def copy(self) -> Track:
+        return replace(self, g=Gaussian(self.g.x.copy(), self.g.P.copy()))
+
+
+@dataclass
+class TrackState:
+    track: Track | None = None
+    pending: list[Fix] = field(default_factory=list)
+    flights: int = 0  # flight ids handed out
+    counters: Counters = field(default_factory=Counters)
+
+    def copy(self) -> TrackState:
+        return TrackState(
+            None if self.track is None else self.track.copy(),
+            list(self.pending),
+            self.flights,
+            replace(self.counters),
+        )
+
+
+def fit_start(fixes: list[Fix], model: BallModel, cfg: TrackerConfig) -> tuple[Gaussian, float] | None:
+    """Position and velocity at the last fix from a weighted least-squares fit of a short arc.
+
+    The arc has constant acceleration: gravity plus the drag at the fitted velocity (two passes).
+    Returns the 9-state Gaussian (spin from its prior) and the fit's chi-square per degree of
+    freedom, or None if the fixes are not one ballistic arc.
+    """
+    n = len(fixes)
+    if n < 2:
+        return None
+    t_ref = fixes[-1].stamp
+    taus = [f.stamp - t_ref for f in fixes]
+    if taus[0] >= 0.0:  # all at one instant: no velocity
+        return None
+    Ws = []
+    for f in fixes:
+        try:
+            Ws.append(np.linalg.inv(f.R))
+        except np.linalg.LinAlgError:
+            return None
+    acc = np.array([0.0, 0.0, -model.gravity])
+    sol = cov = None
+    chi2 = math.inf
+    for _ in range(2):
+        N = np.zeros((6, 6))
+        b = np.zeros(6)
+        for tau, f, W in zip(taus, fixes, Ws, strict=True):
+            Hm = np.hstack([np.eye(3), tau * np.eye(3)])
+            zc = f.z - 0.5 * tau * tau * acc
+            N += Hm.T @ W @ Hm
+            b += Hm.T @ W @ zc
+        try:
+            cov = np.linalg.inv(N)
+        except np.linalg.LinAlgError:
+            return None
+        sol = cov @ b
+        v = sol[3:]
+        acc = np.array([0.0, 0.0, -model.gravity]) - model.k_drag * float(np.linalg.norm(v)) * v
+    assert sol is not None and cov is not None
+    chi2 = 0.0
+    for tau, f, W in zip(taus, fixes, Ws, strict=True):
+        r = f.z - (sol[:3] + tau * sol[3:] + 0.5 * tau * tau * acc)
+        chi2 += float(r @ W @ r)
+    dof = max(3 * n - 6, 1)
+    speed = float(np.linalg.norm(sol[3:]))
+    if not (chi2 / dof <= cfg.init_chi2_per_dof and cfg.init_min_speed_mps <= speed <= cfg.init_max_speed_mps):
+        return None
+    x = np.zeros(N_STATE)
+    x[:6] = sol
+    P = np.zeros((N_STATE, N_STATE))
+    P[:6, :6] = cov * cfg.init_pos_inflate
+    u = sol[3:] / speed
+    P[6:, 6:] = (cfg.init_spin_std_radps**2 * (np.eye(3) - np.outer(u, u))
+                 + cfg.init_rifle_spin_std_radps**2 * np.outer(u, u))
+    return Gaussian(x, P), chi2 / dof
+
+
+def _try_start(pending: list[Fix], model: BallModel, cfg: TrackerConfig) -> Gaussian | None:
+    """Start a track from the pending fixes, tolerating one outlier among them."""
+    if len(pending) < cfg.init_count:
+        return None
+    got = fit_start(pending, model, cfg)
+    if got is not None:
+        return got[0]
+    if len(pending) > cfg.init_count:
+        best: tuple[Gaussian, float] | None = None
+        for i in range(len(pending)):
+            sub = pending[:i] + pending[i + 1 :]
+            r = fit_start(sub, model, cfg)
+            if r is not None and (best is None or r[1] < best[1]):
+                best = r
+        if best is not None:
+            return best[0]
+    return None
+
+
+def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cfg: TrackerConfig) -> None:
+    """Fuse one valid fix into ``state`` (in place). Fixes must come in stamp order."""
+    c = state.counters
+    tr = state.track
+    if tr is not None and fix.stamp - tr.last_fused > cfg.gap_s:
+        state.track = tr = None
+        c.tracks_lost += 1
+        state.pending.clear()
+    if tr is not None:
+        g, bounces = predict(tr.g, fix.stamp - tr.t, model, noise)
+        tr.g, tr.t = g, max(tr.t, fix.stamp)
+        tr.bounced = tr.bounced or bounces > 0
+        res = update(g, fix.z, fix.R, cfg.gate_nis)
+        if res.accepted:
+            tr.g = res.g
+            tr.detections += 1
+            tr.last_fused = fix.stamp
+            tr.rejects_in_row = 0
+            c.fused += 1
+            state.pending.clear()
+            return
+        c.gated += 1
+        tr.rejects_in_row += 1
+    # Unassociated: it may start a track, or (with a track) a new flight after a contact.
+    pending = [f for f in state.pending if fix.stamp - f.stamp <= cfg.init_window_s]
+    pending.append(fix)
+    state.pending = pending
+    if tr is not None and tr.rejects_in_row < cfg.init_count:
+        return
+    g0 = _try_start(pending, model, cfg)
+    if g0 is None:
+        return
+    if tr is not None:
+        c.contacts += 1
+    state.flights += 1
+    state.track = Track(g0, fix.stamp, state.flights, len(pending), False, fix.stamp)
+    state.pending = []
+    c.tracks_started += 1
+    c.fused += len(pending)
+
+
+@dataclass
+class IngestCounters:
+    invalid: int = 0  # NaN, inf, absurd position or covariance: rejected
+    duplicate: int = 0  # the same rig's frame twice
+    too_old: int = 0  # older than the history: dropped
+    late: int = 0  # older than the newest fused: rewound and replayed
+    replayed: int = 0  # fixes fused again by those rewinds
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a fix can physically be (world frame): anything else is rejected as absurd."""
+
+    x_range_m: tuple[float, float] = (-15.0, 40.0)
+    y_range_m: tuple[float, float] = (-15.0, 15.0)
+    z_range_m: tuple[float, float] = (-0.5, 15.0)
+    min_var_m2: float = 1e-8  # (0.1 mm)^2: a singular covariance would make the gain blow up
+    max_var_m2: float = 25.0  # (5 m)^2: a fix that vague carries no information
+
+
+def validate(fix: Fix, lim: Limits) -> str | None:
+    """Why the fix is unusable, or None."""
+    z, R = fix.z, fix.R
+    if z.shape != (3,) or R.shape != (3, 3):
+        return "shape"
+    if not (math.isfinite(fix.stamp) and np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+        return "not finite"
+    if not (lim.x_range_m[0] <= z[0] <= lim.x_range_m[1] and lim.y_range_m[0] <= z[1] <= lim.y_range_m[1]
+            and lim.z_range_m[0] <= z[2] <= lim.z_range_m[1]):
+        return "position outside the court volume"
+    (a, b, c), (b2, d, e), (c2, e2, f) = R.tolist()
+    if max(abs(b - b2), abs(c - c2), abs(e - e2)) > 1e-9 * max(1.0, a, d, f):
+        return "covariance not symmetric"
+    if max(a, d, f) > lim.max_var_m2:
+        return "covariance too large"
+    # Cholesky pivots: each at least the smallest variance (positive definite and not degenerate).
+    lo = lim.min_var_m2
+    if not a >= lo:
+        return "covariance degenerate"
+    l21, l31 = b / math.sqrt(a), c / math.sqrt(a)
+    p2 = d - l21 * l21
+    if not p2 >= lo:
+        return "covariance degenerate"
+    l32 = (e - l21 * l31) / math.sqrt(p2)
+    if not f - l31 * l31 - l32 * l32 >= lo:
+        return "covariance degenerate"
+    return None
+
+
+@dataclass
+class _Entry:
+    fix: Fix
+    before: TrackState  # the state before this fix was fused
+
+
+class Fusion:
+    """The stateful estimator: history, rewinds, and the readout of the state and the crossing."""
+
+    def __init__(self, model: BallModel | None = None, noise: NoiseModel | None = None,
+                 cfg: TrackerConfig | None = None, limits: Limits | None = None, *,
+                 rollout_step_s: float = 0.05, horizon_s: float = 4.0) -> None:
+        self.rollout_step_s = rollout_step_s
+        self.horizon_s = horizon_s
+        self.model = model or BallModel()
+        self.noise = noise or NoiseModel()
+        self.cfg = cfg or TrackerConfig()
+        self.limits = limits or Limits()
+        self.state = TrackState()
+        self.counts = IngestCounters()
+        self._hist: list[_Entry] = []
+        self._stamps: list[float] = []
+        self._seen: set[tuple[str, int]] = set()
+        self.last_error = ""
+
+    @property
+    def newest(self) -> float:
+        return self._stamps[-1] if self._stamps else -math.inf
+
+    def ingest(self, fix: Fix) -> bool:
+        """Take one detection in arrival order. False if it was rejected or dropped (and counted)."""
+        why = validate(fix, self.limits)
+        if why is not None:
+            self.counts.invalid += 1
+            self.last_error = f"{fix.rig_id}#{fix.seq}: {why}"
+            return False
+        key = (fix.rig_id, fix.seq)
+        if key in self._seen:
+            self.counts.duplicate += 1
+            return False
+        if fix.stamp < self.newest - self.cfg.history_s:
+            self.counts.too_old += 1
+            return False
+        self._seen.add(key)
+        if fix.stamp >= self.newest:
+            self._hist.append(_Entry(fix, self.state.copy()))
+            self._stamps.append(fix.stamp)
+            process(self.state, fix, self.model, self.noise, self.cfg)
+        else:
+            i = bisect.bisect_right(self._stamps, fix.stamp)
+            self.counts.late += 1
+            self.state = self._hist[i].before.copy()
+            self._hist.insert(i, _Entry(fix, self.state.copy()))
+            self._stamps.insert(i, fix.stamp)
+            process(self.state, fix, self.model, self.noise, self.cfg)
+            for e in self._hist[i + 1 :]:
+                e.before = self.state.copy()
+                process(self.state, e.fix, self.model, self.noise, self.cfg)
+                self.counts.replayed += 1
+        self._prune()
+        return True
+
+    def _prune(self) -> None:
+        cut = self.newest - self.cfg.history_s
+        k = bisect.bisect_left(self._stamps, cut)
+        if k > 0:
+            for e in self._hist[:k]:
+                self._seen.discard((e.fix.rig_id, e.fix.seq))
+            del self._hist[:k]
+            del self._stamps[:k]
+
+    # --- readout
+    @property
+    def track(self) -> Track | None:
+        tr = self.state.track
+        if tr is not None and self.newest - tr.last_fused > self.cfg.gap_s:
+            return None
+        return tr
+
+    def state_at(self, t: float) -> tuple[Track, Gaussian, bool] | None:
+        """The track and its Gaussian predicted to ``t`` (never earlier than its last fix)."""
+        tr = self.track
+        if tr is None or t - tr.last_fused > self.cfg.gap_s:
+            return None
+        g, bounces = predict(tr.g, t - tr.t, self.model, self.noise)
+        return tr, g, tr.bounced or bounces > 0
+
+    def predict_plane(self, t: float, plane_x: float) -> tuple[Track, float, Crossing, bool] | None:
+        """Crossing of x = plane_x from the estimate at ``t``: (track, start time, crossing, confident)."""
+        got = self.state_at(t)
+        if got is None:
+            return None
+        tr, g, _ = got
+        t0 = max(t, tr.t)
+        c = rollout(g, plane_x, self.model, self.noise, horizon_s=self.horizon_s, step_s=self.rollout_step_s)
+        return tr, t0, c, self.confident(tr, c)
+
+    def confident(self, tr: Track, c: Crossing) -> bool:
+        """The stated criterion (README): enough fixes, a crossing, and a tight enough spread."""
+        if not c.crosses or tr.detections < self.cfg.min_detections_confident:
+            return False
+        ev = np.linalg.eigvalsh(c.cov_tyz[1:, 1:])
+        return bool(math.sqrt(max(float(ev[-1]), 0.0)) <= self.cfg.confident_point_std_m
+                    and math.sqrt(max(float(c.cov_tyz[0, 0]), 0.0)) <= self.cfg.confident_time_std_s)

@@ -1,0 +1,158 @@
+"""The filter's forms checked against one another: analytic vs numerical Jacobians, the EKF's
+covariance vs Monte Carlo through the flow, and the EKF against filterpy's UKF."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from esther_fusion.dynamics import BallModel, bounce_map, deriv, jacobian, step
+from esther_fusion.ekf import Gaussian, NoiseModel, flow, predict, rollout, update
+
+M = BallModel()
+FLYING = np.array([8.0, 0.3, 1.0, -7.5, 0.4, 3.0, 20.0, -120.0, 15.0])
+LANDING = np.array([3.0, 0.3, 0.045, -7.0, 0.2, -3.0, 10.0, -100.0, 5.0])
+
+
+def numjac(fn, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    cols = []
+    for i in range(len(x)):
+        e = np.zeros(len(x))
+        e[i] = eps
+        cols.append((fn(x + e) - fn(x - e)) / (2 * eps))
+    return np.stack(cols, axis=1)
+
+
+def test_drag_opposes_every_component_of_the_motion() -> None:
+    m = BallModel(k_lift=0.0)
+    for v in ([-8.0, 2.0, 3.0], [5.0, -1.0, -4.0]):
+        x = np.array([0.0, 0.0, 1.0, *v, 0.0, 0.0, 0.0])
+        a = deriv(x, m)[3:6] - np.array([0.0, 0.0, -m.gravity])
+        assert np.all(np.sign(a) == -np.sign(v))
+
+
+def test_topspin_pulls_down_and_slice_holds_up() -> None:
+    v = [-8.0, 0.0, 0.0]
+    top = deriv(np.array([5.0, 0.0, 1.0, *v, 0.0, -120.0, 0.0]), M)[5]
+    slice_ = deriv(np.array([5.0, 0.0, 1.0, *v, 0.0, 120.0, 0.0]), M)[5]
+    assert top < -M.gravity < slice_
+
+
+def test_jacobian_of_the_vector_field_matches_numerical() -> None:
+    assert np.allclose(jacobian(FLYING, M), numjac(lambda x: deriv(x, M), FLYING), atol=1e-7)
+
+
+@pytest.mark.parametrize("x0", [FLYING, LANDING])
+@pytest.mark.parametrize("h", [0.007, 0.05])
+def test_step_jacobian_matches_numerical_including_across_a_bounce(x0: np.ndarray, h: float) -> None:
+    r = step(x0, h, M)
+    assert r.bounced == (x0 is LANDING)
+    Jn = numjac(lambda x: step(x, h, M, with_jacobian=False).x, x0)
+    assert r.J is not None
+    assert np.allclose(r.J, Jn, atol=2e-5 if h > 0.01 else 1e-6)
+
+
+def test_bounce_map_parameter_jacobian_matches_numerical() -> None:
+    p0 = np.array([M.restitution, M.friction_a, M.friction_b])
+    _, _, Gp = bounce_map(LANDING, M)
+    assert np.allclose(Gp, numjac(lambda p: bounce_map(LANDING, M, p)[0], p0), atol=1e-7)
+
+
+def test_bounce_timing_and_rebound_are_exact_without_air() -> None:
+    """Dropped from 1 m in vacuum: lands at sqrt(2 (1 - r) / g), rises at e times its speed."""
+    m = BallModel(k_drag=0.0, k_lift=0.0)
+    x0 = np.array([2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    tb = math.sqrt(2 * (1.0 - m.radius) / m.gravity)
+    h = 0.5
+    r = step(x0, h, m)
+    assert r.bounced
+    assert r.t_bounce == pytest.approx(tb, abs=1e-9)
+    up = m.restitution * m.gravity * tb
+    dt = h - tb
+    assert r.x[2] == pytest.approx(m.radius + up * dt - 0.5 * m.gravity * dt * dt, abs=1e-9)
+    assert r.x[5] == pytest.approx(up - m.gravity * dt, abs=1e-9)
+
+
+def test_bounce_time_with_air_matches_a_fine_integration() -> None:
+    """The bounce found inside a long step agrees with 0.1 ms steps to well under a millisecond."""
+    x = LANDING.copy()
+    x[2] = 0.3
+    t, xs = 0.0, x.copy()
+    while True:
+        rs = step(xs, 1e-4, M, with_jacobian=False)
+        if rs.bounced:
+            t += rs.t_bounce
+            break
+        xs = rs.x
+        t += 1e-4
+    r = step(x, 0.1, M)
+    assert r.bounced
+    assert abs(r.t_bounce - t) < 1e-6
+
+
+def test_ekf_covariance_matches_monte_carlo_through_a_bounce() -> None:
+    rng = np.random.default_rng(3)
+    P0 = np.diag([0.01**2] * 3 + [0.05**2] * 3 + [10.0**2] * 3)
+    x0 = np.array([4.0, 0.2, 0.6, -7.0, 0.3, -1.0, 0.0, -80.0, 0.0])
+    m = BallModel(restitution_std=0.0, friction_a_std=0.0, friction_b_std=0.0, spin_after_bounce_std=0.0)
+    noise = NoiseModel(accel_psd=1e-12, spin_psd=0.0)
+    g, bounces = predict(Gaussian(x0, P0), 0.3, m, noise)
+    assert bounces == 1
+    L = np.linalg.cholesky(P0)
+    samples = np.array([flow(x0 + L @ rng.standard_normal(9), 0.3, m) for _ in range(1500)])
+    mc = np.cov(samples[:, :6].T)
+    sd_ekf, sd_mc = np.sqrt(np.diag(g.P[:6, :6])), np.sqrt(np.diag(mc))
+    assert np.allclose(sd_ekf, sd_mc, rtol=0.12)
+    assert np.allclose(g.x[:6], samples[:, :6].mean(axis=0), atol=3 * sd_mc / math.sqrt(1500) + 1e-3)
+
+
+def test_ekf_agrees_with_filterpy_ukf_on_the_same_fixes() -> None:
+    """Same model, same noise, same fixes: the two filters' estimates agree within their spread."""
+    rng = np.random.default_rng(7)
+    noise = NoiseModel()
+    truth = np.array([9.0, -0.5, 1.1, -8.0, 0.5, 3.0, 0.0, -100.0, 0.0])
+    R = np.diag([0.01**2, 0.01**2, 0.05**2])
+    P0 = np.diag([0.05**2] * 3 + [0.5**2] * 3 + [60.0**2] * 3)
+    x0 = truth + np.sqrt(np.diag(P0)) * rng.standard_normal(9) * 0.5
+    dt = 1 / 100
+    ukf = UnscentedKalmanFilter(
+        dim_x=9, dim_z=3, dt=dt, hx=lambda x: x[:3], fx=lambda x, dt: flow(x, dt, M),
+        points=MerweScaledSigmaPoints(9, alpha=0.3, beta=2.0, kappa=-6.0),
+    )
+    ukf.x, ukf.P, ukf.R = x0.copy(), P0.copy(), R
+    from esther_fusion.dynamics import process_noise
+
+    ukf.Q = process_noise(dt, noise.accel_psd, noise.spin_psd)
+    g = Gaussian(x0.copy(), P0.copy())
+    xt = truth.copy()
+    for _ in range(60):  # through the bounce at ~0.45 s
+        xt = flow(xt, dt, M)
+        z = xt[:3] + rng.multivariate_normal(np.zeros(3), R)
+        g, _ = predict(g, dt, M, noise)
+        g = update(g, z, R, gate_nis=1e9).g
+        ukf.predict()
+        ukf.update(z)
+    sd = np.sqrt(np.diag(g.P))
+    assert np.all(np.abs(g.x - ukf.x)[:6] < 0.5 * sd[:6])
+    assert np.allclose(np.sqrt(np.diag(ukf.P))[:6], sd[:6], rtol=0.25)
+
+
+def test_rollout_crossing_covariance_matches_monte_carlo() -> None:
+    rng = np.random.default_rng(5)
+    P0 = np.diag([0.02**2] * 3 + [0.1**2] * 3 + [5.0**2] * 3)
+    x0 = np.array([8.5, 0.2, 1.0, -7.5, 0.2, 4.0, 0.0, -60.0, 0.0])
+    m = BallModel(restitution_std=0.0, friction_a_std=0.0, friction_b_std=0.0, spin_after_bounce_std=0.0)
+    noise = NoiseModel(accel_psd=1e-12, spin_psd=0.0)
+    c = rollout(Gaussian(x0, P0), 0.5, m, noise)
+    assert c.crosses and c.bounces == 1
+    L = np.linalg.cholesky(P0)
+    out = []
+    for _ in range(400):
+        ci = rollout(Gaussian(x0 + L @ rng.standard_normal(9), np.zeros((9, 9))), 0.5, m, noise)
+        out.append([ci.t, ci.point[1], ci.point[2]])
+    mc = np.cov(np.array(out).T)
+    assert np.allclose(np.sqrt(np.diag(c.cov_tyz)), np.sqrt(np.diag(mc)), rtol=0.15)
+    assert c.point[0] == 0.5
