@@ -77,15 +77,21 @@ def jacobian(q: Sequence[float] | F64, point_in_tool: Sequence[float] | F64 = RA
 
     Rows 0-2: linear velocity of the point; rows 3-5: angular velocity of the tool.
     """
-    Ts = frames(q)
+    return jacobian_from_frames(frames(q), point_in_tool)
+
+
+def jacobian_from_frames(Ts: list[F64], point_in_tool: Sequence[float] | F64 = RACKET_OFFSET) -> F64:
+    """:func:`jacobian` from already computed :func:`frames` (saves a forward pass)."""
     Tn = Ts[-1]
     p = Tn[:3, :3] @ np.asarray(point_in_tool, dtype=float) + Tn[:3, 3]
-    J = np.zeros((6, N))
-    for i in range(N):
-        z = Ts[i][:3, 2]
-        o = Ts[i][:3, 3]
-        J[:3, i] = np.cross(z, p - o)
-        J[3:, i] = z
+    Z = np.array([T[:3, 2] for T in Ts[:N]])
+    D = p - np.array([T[:3, 3] for T in Ts[:N]])
+    J = np.empty((6, N))
+    # z x (p - o), written out: np.cross costs more than the whole forward pass here.
+    J[0] = Z[:, 1] * D[:, 2] - Z[:, 2] * D[:, 1]
+    J[1] = Z[:, 2] * D[:, 0] - Z[:, 0] * D[:, 2]
+    J[2] = Z[:, 0] * D[:, 1] - Z[:, 1] * D[:, 0]
+    J[3:] = Z.T
     return J
 
 
@@ -121,7 +127,11 @@ class RacketFace:
 
 def racket_face_base(q: Sequence[float] | F64) -> RacketFace:
     """The racket face in the WAM base frame."""
-    T = frames(q)[-1]
+    return face_from_tool(frames(q)[-1])
+
+
+def face_from_tool(T: F64) -> RacketFace:
+    """The racket face (WAM base frame) from the tool plate's 4x4 transform."""
     R = T[:3, :3]
     return RacketFace(R @ RACKET_OFFSET + T[:3, 3], R[:, 0].copy(), R[:, 2].copy(), R[:, 1].copy())
 
