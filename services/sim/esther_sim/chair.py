@@ -133,12 +133,18 @@ class ChairPlant:
 
     def __init__(self, params: ChairPlantParams | None = None, rng: np.random.Generator | None = None,
                  *, x: float = 0.0, y: float = 0.0, yaw: float = 0.0, t: float = 0.0) -> None:
-        self.params = params or ChairPlantParams()
+        self.params = p = params or ChairPlantParams()
         self._rng = rng if rng is not None else np.random.default_rng(0)
         self.state = ChairState(t=t, x=x, y=y, yaw=yaw)
         self._setpoint_turns_s = [0.0, 0.0]  # defaults to stopped
+        self._setpoint_mps = [0.0, 0.0]  # the same, clamped to the cap, at the wheel surface
         self._command_t: float | None = None
-        self._friction_z = self._rng.standard_normal(2)  # latent of the friction process, per side
+        self._normals: list[float] = []  # drawn from the Generator in blocks (cheap, still deterministic)
+        self._friction_z = [self._normal(), self._normal()]  # latent of the friction process, per side
+        self._cap = p.wheel_speed_cap_mps
+        self._to_surface = _TWO_PI * p.wheel_radius_m / p.gear_ratio
+        self._traction = p.traction_limits_mps2()
+        self._kinetic = p.kinetic_friction_ratio
 
     # ---------------------------------------------------------------- input
     def command(self, left_turns_s: float, right_turns_s: float, t: float | None = None) -> None:
@@ -151,6 +157,7 @@ class ChairPlant:
                 self.state.faults += 1
                 sp.append(0.0)
         self._setpoint_turns_s = sp
+        self._setpoint_mps = [min(self._cap, max(-self._cap, v * self._to_surface)) for v in sp]
         self._command_t = self.state.t if t is None else t
 
     def command_msg(self, msg: ChairMotorCommand) -> None:
@@ -172,6 +179,11 @@ class ChairPlant:
         var = self.params.friction_variation
         return (1.0 - var / (1.0 + math.exp(-2.0 * z[0])), 1.0 - var / (1.0 + math.exp(-2.0 * z[1])))
 
+    def _normal(self) -> float:
+        if not self._normals:
+            self._normals = self._rng.standard_normal(1024).tolist()
+        return self._normals.pop()
+
     # ---------------------------------------------------------------- dynamics
     def advance(self, t: float) -> ChairState:
         """Step the plant to time ``t`` (no-op if ``t`` is not ahead)."""
@@ -181,14 +193,22 @@ class ChairPlant:
             self.state.t = t  # exact, no accumulated rounding
         return self.state
 
+    def _stale_by(self, t: float) -> bool:
+        timeout = self.params.watchdog_timeout_s
+        return timeout is not None and self._command_t is not None and t - self._command_t > timeout
+
     def step(self, dt: float) -> ChairState:
         if not math.isfinite(dt) or dt < 0.0:
             raise ValueError(f"step needs a finite, non-negative dt, got {dt}")
         s = self.state
-        if (not any(s.wheel_mps) and not any(s.ground_mps) and not any(self._setpoint_turns_s)
-                and not any(s.slipping)):
+        sp = self._setpoint_mps
+        settled = (not s.slipping[0] and not s.slipping[1] and s.wheel_mps[0] == s.ground_mps[0]
+                   and s.wheel_mps[1] == s.ground_mps[1])
+        if settled and not any(s.wheel_mps) and not any(sp):
             s.t += dt  # at rest and commanded to rest: nothing moves (the common case, made cheap)
             s.accel_body = (0.0, 0.0)
+        elif settled and s.wheel_mps == sp and not self._stale_by(s.t + dt):
+            self._cruise(dt)  # wheels at their setpoints, gripping: an exact constant-twist arc
         else:
             n = max(1, math.ceil(dt / self.params.max_substep_s - 1e-9))
             h = dt / n
@@ -197,35 +217,49 @@ class ChairPlant:
         self._advance_friction(dt)
         return self.state
 
+    def _cruise(self, dt: float) -> None:
+        s, r = self.state, self.params.wheel_radius_m
+        v, omega = s.v, s.omega
+        yaw_mid = s.yaw + 0.5 * omega * dt
+        # chord of the arc: length v dt sinc(omega dt / 2), along the mid-yaw
+        half = 0.5 * omega * dt
+        chord = v * dt * (math.sin(half) / half if abs(half) > 1e-9 else 1.0)
+        s.x += chord * math.cos(yaw_mid)
+        s.y += chord * math.sin(yaw_mid)
+        s.yaw = math.remainder(s.yaw + omega * dt, _TWO_PI)
+        s.wheel_angle_rad[0] += s.wheel_mps[0] * dt / r
+        s.wheel_angle_rad[1] += s.wheel_mps[1] * dt / r
+        s.accel_body = (0.0, v * omega)
+        s.t += dt
+
     def _substep(self, h: float) -> None:
         p, s = self.params, self.state
-        stale = (p.watchdog_timeout_s is not None and self._command_t is not None
-                 and s.t - self._command_t > p.watchdog_timeout_s)
-        cap = p.wheel_speed_cap_mps
+        stale = self._stale_by(s.t)
         decay = math.exp(-h / p.motor_time_constant_s)
-        factors = self.friction_factors()
+        factors = self.friction_factors() if p.friction_variation > 0.0 else (1.0, 1.0)
+        up0, down0 = self._traction
+        kin = self._kinetic
+        a_motor, a_spin = p.motor_accel_limit_mps2, p.spin_accel_limit_mps2
         v_old = s.v
         for i in range(2):
-            sp = 0.0 if stale else turns_s_to_surface_mps(self._setpoint_turns_s[i], p.wheel_radius_m, p.gear_ratio)
-            sp = min(cap, max(-cap, sp))
+            sp = 0.0 if stale else self._setpoint_mps[i]
             w, u = s.wheel_mps[i], s.ground_mps[i]
             w_first_order = sp + (w - sp) * decay  # the velocity loop's wish for the wheel
             if abs(w_first_order - sp) < 1e-9:
-                w_first_order = sp  # settled: lets the chair come exactly to rest
-            a_up, a_down = p.traction_limits_mps2(factors[i])
-            k_up, k_down = a_up * p.kinetic_friction_ratio, a_down * p.kinetic_friction_ratio
+                w_first_order = sp  # settled: lets the chair come exactly to rest or to cruise
+            a_up, a_down = up0 * factors[i], down0 * factors[i]
             if not s.slipping[i]:
-                w_motor = move_toward(w, w_first_order, h, p.motor_accel_limit_mps2, p.motor_accel_limit_mps2)
+                w_motor = move_toward(w, w_first_order, h, a_motor, a_motor)
                 u_grip = move_toward(u, w_motor, h, a_up, a_down)
                 if abs(u_grip - w_motor) <= 1e-12:
                     w_new = u_new = w_motor
                 else:  # the motor asks more than the tyre holds: it breaks loose
-                    w_new = move_toward(w, w_first_order, h, p.spin_accel_limit_mps2, p.spin_accel_limit_mps2)
-                    u_new = move_toward(u, w_new, h, k_up, k_down)
+                    w_new = move_toward(w, w_first_order, h, a_spin, a_spin)
+                    u_new = move_toward(u, w_new, h, a_up * kin, a_down * kin)
                     s.slipping[i] = abs(u_new - w_new) > 1e-12
             else:
-                w_new = move_toward(w, w_first_order, h, p.spin_accel_limit_mps2, p.spin_accel_limit_mps2)
-                u_new = move_toward(u, w_new, h, k_up, k_down)
+                w_new = move_toward(w, w_first_order, h, a_spin, a_spin)
+                u_new = move_toward(u, w_new, h, a_up * kin, a_down * kin)
                 if abs(u_new - w_new) <= 1e-12:
                     s.slipping[i] = False
                     u_new = w_new
@@ -248,4 +282,6 @@ class ChairPlant:
         if self.params.friction_variation <= 0.0:
             return
         a = math.exp(-h / self.params.friction_correlation_s)
-        self._friction_z = a * self._friction_z + math.sqrt(1.0 - a * a) * self._rng.standard_normal(2)
+        b = math.sqrt(1.0 - a * a)
+        z = self._friction_z
+        self._friction_z = [a * z[0] + b * self._normal(), a * z[1] + b * self._normal()]

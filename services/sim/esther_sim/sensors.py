@@ -1,0 +1,372 @@
+"""The chair's sensors: motor encoders, the IMU and a Velodyne Puck-like LiDAR, over the plant.
+
+- Encoders: 8192 counts per motor revolution (after the gearbox's input, so 20 x 8192 per wheel
+  turn), cumulative, quantised by the quadrature count (floor), sampled at 250 Hz.
+- IMU (the ZED2's, at the base link, axes x forward, y left, z up), 400 Hz: angular rate and
+  specific force (+g on z at rest) with white noise given by its density, and biases that start
+  at a random turn-on value and random-walk.
+- LiDAR: 16 rings over -15..+15 deg, 360 deg at ``columns`` azimuths per revolution, 20 Hz, range
+  noise, beams lost on netting with the surface's hit probability. Rays are cast from the sensor's
+  pose at each column's firing time (the chair moves during a revolution, as on the real sensor),
+  against the hall map (:class:`HallMap`, a YAML file in ``maps/``) and the floor. Points are in
+  the sensor frame at firing time, in firing order: the sensor turns counter-clockwise from its +x
+  axis, so a point's time is ``stamp + duration_s * (atan2(y, x) mod 2 pi) / (2 pi)``.
+
+:class:`ChairWithSensors` steps a plant to each sample's exact time and returns the messages due.
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from esther_shared.config import ConfigError, read_mapping
+from esther_shared.court import GRAVITY_MPS2
+from esther_shared.robot import CHAIR
+from esther_shared.schemas import EncoderSample, ImuSample, LidarScan, Message
+from esther_sim.chair import ChairPlant
+
+F64 = NDArray[np.float64]
+Vec2 = tuple[float, float]
+
+# ---------------------------------------------------------------------------------------------
+# The hall map
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Panel(_Strict):
+    name: str
+    kind: str
+    a: Vec2
+    b: Vec2
+    bottom_m: Vec2 = (0.0, 0.0)
+    top_m: Vec2
+    hit_probability: float = Field(default=1.0, ge=0.0, le=1.0)
+
+
+class Cylinder(_Strict):
+    name: str
+    kind: str
+    centre: Vec2
+    radius_m: float = Field(gt=0.0)
+    bottom_m: float = 0.0
+    top_m: float
+
+
+class Box(_Strict):
+    name: str
+    kind: str
+    min: tuple[float, float, float]
+    max: tuple[float, float, float]
+
+
+class HallMap(_Strict):
+    """A hall's static surfaces (format documented in maps/indoor-court.yaml)."""
+
+    format: Literal["esther-hall-map"]
+    version: Literal[1]
+    name: str
+    floor_z_m: float = 0.0
+    panels: tuple[Panel, ...] = ()
+    cylinders: tuple[Cylinder, ...] = ()
+    boxes: tuple[Box, ...] = ()
+
+
+def map_path(name: str = "indoor-court") -> Path:
+    """The packaged map of that name (maps/NAME.yaml)."""
+    return Path(str(resources.files("esther_sim.maps").joinpath(f"{name}.yaml")))
+
+
+def load_map(name_or_path: str | Path = "indoor-court") -> HallMap:
+    """A packaged map by name, or a map file by path; ConfigError naming the file and field."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml", ".json"):
+        path = map_path(str(name_or_path))
+    data = read_mapping(path)
+    try:
+        return HallMap.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        loc = ".".join(str(p) for p in err.get("loc", ())) or "<map>"
+        raise ConfigError(str(path), loc, err.get("msg", "invalid")) from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoders
+
+
+@dataclass(frozen=True)
+class EncoderParams:
+    counts_per_rev: int = CHAIR.encoder_cpr  # at the motor
+    rate_hz: float = CHAIR.encoder_rate_hz
+
+
+def encoder_sample(t: float, motor_turns: tuple[float, float], params: EncoderParams | None = None) -> EncoderSample:
+    p = params or EncoderParams()
+    return EncoderSample(stamp=t, left_counts=math.floor(motor_turns[0] * p.counts_per_rev),
+                         right_counts=math.floor(motor_turns[1] * p.counts_per_rev))
+
+
+# ---------------------------------------------------------------------------------------------
+# IMU
+
+
+@dataclass(frozen=True)
+class ImuParams:
+    rate_hz: float = CHAIR.imu_rate_hz
+    # A BMI085-class MEMS IMU (the ZED2's): datasheet noise densities, bias instabilities.
+    gyro_noise_density_rad_s_sqrt_hz: float = 2.4e-4  # 0.014 deg/s/sqrt(Hz)
+    accel_noise_density_mps2_sqrt_hz: float = 1.7e-3  # 175 ug/sqrt(Hz)
+    gyro_bias_walk_rad_s2_sqrt_hz: float = 2.0e-5
+    accel_bias_walk_mps3_sqrt_hz: float = 3.0e-4
+    gyro_turn_on_bias_rad_s: float = 0.005  # ~0.3 deg/s
+    accel_turn_on_bias_mps2: float = 0.05
+    gravity_mps2: float = GRAVITY_MPS2
+
+
+class ImuModel:
+    def __init__(self, params: ImuParams | None = None, rng: np.random.Generator | None = None) -> None:
+        self.params = p = params or ImuParams()
+        self._rng = rng if rng is not None else np.random.default_rng(1)
+        self._current_bias = (list(self._rng.normal(0.0, p.gyro_turn_on_bias_rad_s, 3))
+                              + list(self._rng.normal(0.0, p.accel_turn_on_bias_mps2, 3)))
+        sq = math.sqrt(p.rate_hz)
+        self._sigma = np.array([p.gyro_noise_density_rad_s_sqrt_hz * sq] * 3
+                               + [p.accel_noise_density_mps2_sqrt_hz * sq] * 3)
+        isq = 1.0 / sq
+        self._walk = np.array([p.gyro_bias_walk_rad_s2_sqrt_hz * isq] * 3 + [p.accel_bias_walk_mps3_sqrt_hz * isq] * 3)
+        self._noise: list[list[float]] = []
+        self._bias: list[list[float]] = []
+        self._i = 0
+
+    @property
+    def gyro_bias(self) -> F64:
+        """Current gyro bias, rad/s (the truth a filter would estimate)."""
+        return np.array(self._current_bias[:3])
+
+    @property
+    def accel_bias(self) -> F64:
+        return np.array(self._current_bias[3:])
+
+    def _draw(self) -> tuple[list[float], list[float]]:
+        """This sample's (noise, bias) as lists of (gyro xyz, accel xyz); biases walk in blocks."""
+        if self._i >= len(self._noise):
+            n = 512
+            r = self._rng.standard_normal((n, 12))
+            noise = r[:, :6] * self._sigma
+            bias = np.asarray(self._current_bias) + np.cumsum(r[:, 6:] * self._walk, axis=0)
+            self._noise, self._bias, self._i = noise.tolist(), bias.tolist(), 0
+        i = self._i
+        self._i += 1
+        return self._noise[i], self._bias[i]
+
+    def sample(self, t: float, omega: float, accel_body: tuple[float, float]) -> ImuSample:
+        """One sample of a chair moving in the plane: yaw rate and (forward, left) acceleration."""
+        n, b = self._draw()
+        self._current_bias = b
+        return ImuSample(stamp=t, gyro=(n[0] + b[0], n[1] + b[1], n[2] + b[2] + omega),
+                         accel=(n[3] + b[3] + accel_body[0], n[4] + b[4] + accel_body[1],
+                                n[5] + b[5] + self.params.gravity_mps2))
+
+
+# ---------------------------------------------------------------------------------------------
+# LiDAR
+
+
+@dataclass(frozen=True)
+class LidarParams:
+    rate_hz: float = CHAIR.lidar_rate_hz
+    rings: int = 16
+    elevation_min_deg: float = -15.0
+    elevation_max_deg: float = 15.0
+    columns: int = 450  # 0.8 deg: a Puck at 20 Hz fires ~900 a turn; half keeps a scan cheap
+    range_noise_m: float = 0.03  # Puck: +-3 cm typical accuracy
+    min_range_m: float = 0.5  # closer returns (the robot itself) are blanked
+    max_range_m: float = 100.0
+    # On the chair (base link): on a mast behind the arm, above the WAM's shoulder so it sees over it.
+    mount_xyz_m: tuple[float, float, float] = (-0.35, 0.0, 1.35)
+    mount_yaw_rad: float = 0.0
+
+
+def pack_points(points: ArrayLike, stamp: float, duration_s: float) -> LidarScan:
+    pts = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
+    return LidarScan(stamp=stamp, duration_s=duration_s, count=len(pts),
+                     points_b64=base64.b64encode(pts.tobytes()).decode("ascii"))
+
+
+def unpack_points(scan: LidarScan) -> NDArray[np.float32]:
+    """(count, 3) float32 points of a scan; ValueError if the payload does not hold ``count`` points."""
+    raw = base64.b64decode(scan.points_b64, validate=True)
+    if len(raw) != 12 * scan.count:
+        raise ValueError(f"LidarScan holds {len(raw)} bytes, {12 * scan.count} expected for {scan.count} points")
+    return np.frombuffer(raw, dtype="<f4").reshape(-1, 3)
+
+
+class LidarModel:
+    """Casts a revolution's beams against a :class:`HallMap`."""
+
+    def __init__(self, hall: HallMap, params: LidarParams | None = None,
+                 rng: np.random.Generator | None = None) -> None:
+        self.params = p = params or LidarParams()
+        self.hall = hall
+        self._rng = rng if rng is not None else np.random.default_rng(2)
+        el = np.radians(np.linspace(p.elevation_min_deg, p.elevation_max_deg, p.rings))
+        az = 2.0 * np.pi * np.arange(p.columns) / p.columns
+        # (columns, rings): column-major firing order
+        self._cos_el = np.broadcast_to(np.cos(el), (p.columns, p.rings)).reshape(-1)
+        self._sin_el = np.broadcast_to(np.sin(el), (p.columns, p.rings)).reshape(-1)
+        self._az = np.repeat(az, p.rings)
+        self._frac = np.repeat(np.arange(p.columns) / p.columns, p.rings)
+        self.directions = np.column_stack((self._cos_el * np.cos(self._az), self._cos_el * np.sin(self._az),
+                                           self._sin_el))
+        pa = np.array([q.a for q in hall.panels], dtype=float).reshape(-1, 2)
+        pb = np.array([q.b for q in hall.panels], dtype=float).reshape(-1, 2)
+        self._pa, self._pe = pa, pb - pa
+        self._pbot = np.array([q.bottom_m for q in hall.panels], dtype=float).reshape(-1, 2)
+        self._ptop = np.array([q.top_m for q in hall.panels], dtype=float).reshape(-1, 2)
+        self._pprob = np.array([q.hit_probability for q in hall.panels], dtype=float)
+        self._cc = np.array([c.centre for c in hall.cylinders], dtype=float).reshape(-1, 2)
+        self._cr = np.array([c.radius_m for c in hall.cylinders], dtype=float)
+        self._cz = np.array([(c.bottom_m, c.top_m) for c in hall.cylinders], dtype=float).reshape(-1, 2)
+        self._bmin = np.array([b.min for b in hall.boxes], dtype=float).reshape(-1, 3)
+        self._bmax = np.array([b.max for b in hall.boxes], dtype=float).reshape(-1, 3)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.params.rate_hz
+
+    def ranges(self, origins: F64, dirs: F64) -> F64:
+        """True range of each beam (inf: no return) from world ``origins`` (N,3) along unit ``dirs``."""
+        p = self.params
+        n = len(dirs)
+        best = np.full(n, np.inf)
+        ox, oy, oz = origins[:, 0:1], origins[:, 1:2], origins[:, 2:3]
+        dx, dy, dz = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
+        lo = p.min_range_m
+        if len(self._pa):
+            ex, ey = self._pe[:, 0], self._pe[:, 1]
+            wx, wy = self._pa[:, 0] - ox, self._pa[:, 1] - oy  # (n, P)
+            den = dx * ey - dy * ex
+            with np.errstate(divide="ignore", invalid="ignore"):  # parallel beams: nan/inf, no hit
+                t = (wx * ey - wy * ex) / den
+                s = (wx * dy - wy * dx) / den
+                z = oz + t * dz
+                bottom = self._pbot[:, 0] + s * (self._pbot[:, 1] - self._pbot[:, 0])
+                top = self._ptop[:, 0] + s * (self._ptop[:, 1] - self._ptop[:, 0])
+                ok = (t > lo) & (s >= 0.0) & (s <= 1.0) & (z >= bottom) & (z <= top)
+            porous = self._pprob < 1.0
+            if porous.any():
+                ok &= ~porous | (self._rng.random(ok.shape) < self._pprob)
+            best = np.minimum(best, np.where(ok, t, np.inf).min(axis=1))
+        if len(self._cc):
+            fx, fy = ox - self._cc[:, 0], oy - self._cc[:, 1]
+            a = dx * dx + dy * dy
+            b = fx * dx + fy * dy
+            c = fx * fx + fy * fy - self._cr * self._cr
+            disc = b * b - a * c
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+                z = oz + t * dz
+                ok = (disc >= 0.0) & (a > 1e-12) & (t > lo) & (z >= self._cz[:, 0]) & (z <= self._cz[:, 1])
+            best = np.minimum(best, np.where(ok, t, np.inf).min(axis=1))
+        if len(self._bmin):
+            o = origins[:, None, :]
+            d = dirs[:, None, :]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1 = (self._bmin[None] - o) / d
+                t2 = (self._bmax[None] - o) / d
+            tmin = np.nan_to_num(np.minimum(t1, t2), nan=-np.inf).max(axis=2)
+            tmax = np.nan_to_num(np.maximum(t1, t2), nan=np.inf).min(axis=2)
+            ok = (tmax >= tmin) & (tmin > lo)
+            best = np.minimum(best, np.where(ok, tmin, np.inf).min(axis=1))
+        down = dirs[:, 2] < -1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tf = np.where(down, (self.hall.floor_z_m - origins[:, 2]) / dirs[:, 2], np.inf)
+        best = np.minimum(best, np.where(tf > lo, tf, np.inf))
+        best[best > p.max_range_m] = np.inf
+        return best
+
+    def scan(self, pose_start: tuple[float, float, float], pose_end: tuple[float, float, float],
+             ) -> NDArray[np.float32]:
+        """Points (sensor frame, firing order) of one revolution while the chair's (x, y, yaw) goes
+        linearly from ``pose_start`` to ``pose_end``."""
+        p = self.params
+        x0, y0, yaw0 = pose_start
+        x1, y1, yaw1 = pose_end
+        f = self._frac
+        dyaw = math.remainder(yaw1 - yaw0, 2.0 * math.pi)
+        yaw = yaw0 + f * dyaw
+        cx, cy = x0 + f * (x1 - x0), y0 + f * (y1 - y0)
+        mx, my, mz = p.mount_xyz_m
+        cyaw, syaw = np.cos(yaw), np.sin(yaw)
+        origins = np.column_stack((cx + cyaw * mx - syaw * my, cy + syaw * mx + cyaw * my, np.full_like(f, mz)))
+        heading = yaw + p.mount_yaw_rad + self._az
+        dirs = np.column_stack((self._cos_el * np.cos(heading), self._cos_el * np.sin(heading), self._sin_el))
+        r = self.ranges(origins, dirs)
+        hit = np.isfinite(r)
+        measured = r[hit] + self._rng.normal(0.0, p.range_noise_m, int(hit.sum()))
+        return (self.directions[hit] * measured[:, None]).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# The plant with its sensors
+
+
+class ChairWithSensors:
+    """Steps a :class:`ChairPlant` to each sensor sample's time; ``advance(t)`` returns the messages
+    due in (previous t, t], in time order. LiDAR scans are stamped at the start of their revolution
+    and returned when it completes."""
+
+    def __init__(self, plant: ChairPlant, rng: np.random.Generator, *, hall: HallMap | None = None,
+                 encoder: EncoderParams | None = None, imu: ImuParams | None = None,
+                 lidar: LidarParams | None = None, with_lidar: bool = True) -> None:
+        self.plant = plant
+        self.encoder_params = encoder or EncoderParams()
+        self.imu = ImuModel(imu, np.random.default_rng(rng.integers(2**63)))
+        self.lidar = (LidarModel(hall or load_map(), lidar, np.random.default_rng(rng.integers(2**63)))
+                      if with_lidar else None)
+        self._t0 = plant.state.t
+        self._k = {"encoder": 1, "imu": 1, "lidar": 1}
+        self._periods = {"encoder": 1.0 / self.encoder_params.rate_hz, "imu": 1.0 / self.imu.params.rate_hz}
+        if self.lidar is not None:
+            self._periods["lidar"] = self.lidar.period_s
+        s = plant.state
+        self._lidar_start = (s.x, s.y, s.yaw)
+        self.last_points: NDArray[np.float32] | None = None
+
+    def _next(self) -> tuple[float, str]:
+        return min((self._t0 + self._k[name] * period, name) for name, period in self._periods.items())
+
+    def advance(self, t: float) -> list[Message]:
+        out: list[Message] = []
+        while True:
+            ts, name = self._next()
+            if ts > t + 1e-12:
+                break
+            self.plant.advance(ts)
+            self._k[name] += 1
+            s = self.plant.state
+            if name == "encoder":
+                out.append(encoder_sample(ts, self.plant.motor_turns(), self.encoder_params))
+            elif name == "imu":
+                out.append(self.imu.sample(ts, s.omega, s.accel_body))
+            elif self.lidar is not None:
+                end = (s.x, s.y, s.yaw)
+                pts = self.lidar.scan(self._lidar_start, end)
+                self.last_points = pts
+                period = self.lidar.period_s
+                out.append(pack_points(pts, ts - period, period))
+                self._lidar_start = end
+        self.plant.advance(t)
+        return out
