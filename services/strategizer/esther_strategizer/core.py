@@ -1,0 +1,389 @@
+"""The strategizer's pure core: decisions from predictions, the chair's and the arm's state.
+
+No I/O and no clock: every handler takes ``now`` and returns what to publish and what to log.
+
+Per flight:
+1. the first ball states move the chair early toward the ball's lateral position (the running
+   mean of the fusion's estimates until the first confident prediction), as the paper did;
+2. every fresh, confident prediction that crosses the plane is planned: contact point and time,
+   contact joints, chair pose, palm yaw for the aim, the whole joint trajectory from the arm's
+   state; a plan that moved by less than a threshold is not re-sent;
+3. the arm's trajectory is replanned until ``replan_cutoff_ms`` before the trigger (the earliest
+   joint's swing start): then the stroke is FROZEN, at the trigger TRIGGERED; the chair's goal is
+   refined until ``base_cutoff_ms`` before contact;
+4. after the swing, the arm goes back to the ready pose (the nominal stroke's start).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from esther_shared import schemas as s
+from esther_shared import wam
+from esther_shared.geometry import F64, rot_z
+from esther_strategizer.intercept import Contact, InterceptConfig, centre_in_chair, plan_contact, solve_shoulder_pitch
+from esther_strategizer.stroke import brake_knots, joint_velocity_at_contact, lead_time, move_knots, stroke_knots
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    intercept: InterceptConfig = field(default_factory=InterceptConfig)
+    nominal_height_m: float = 1.36
+    prediction_max_age_s: float = 0.15
+    command_lead_s: float = 0.02
+    replan_cutoff_s: float = 0.03
+    base_cutoff_s: float = 0.3
+    replan_min_change_m: float = 0.002
+    replan_min_change_s: float = 0.001
+    early_goal_min_change_m: float = 0.05
+    chair_accel_mps2: float = 1.42
+    chair_decel_mps2: float = 1.60
+    chair_speed_mps: float = 2.0
+    chair_margin_s: float = 0.1
+    ready_delay_s: float = 0.3
+    ready_tolerance_rad: float = 0.02
+
+
+Event = tuple[str, dict[str, Any]]
+
+
+@dataclass
+class Outputs:
+    plan: s.StrokePlan | None = None
+    goal: s.BaseGoal | None = None
+    command: s.ArmCommand | None = None
+    hit_plane: s.HitPlane | None = None
+    events: list[Event] = field(default_factory=list)
+
+    def log(self, msg: str, **fields: Any) -> None:
+        self.events.append((msg, fields))
+
+
+@dataclass
+class Active:
+    """The trajectory last sent to the arm: the stroke of a flight, or a move to the ready pose."""
+
+    plan_id: int
+    flight_id: int
+    start: float
+    knots: wam.Knots
+    contact: Contact | None
+    t_trigger: float
+    t_end: float
+    q_start: F64
+    q_end: F64
+    frozen: bool = False
+    triggered: bool = False
+
+
+def chair_travel_time(d: float, accel: float, decel: float, v_max: float) -> float:
+    """Time to move ``d`` metres from rest to rest with a trapezoidal speed profile."""
+    d = abs(d)
+    v_peak = math.sqrt(2.0 * d * accel * decel / (accel + decel))
+    if v_peak <= v_max:
+        return v_peak / accel + v_peak / decel
+    d_ramp = v_max * v_max / (2.0 * accel) + v_max * v_max / (2.0 * decel)
+    return v_max / accel + v_max / decel + (d - d_ramp) / v_max
+
+
+class StrategizerCore:
+    def __init__(self, cfg: CoreConfig | None = None) -> None:
+        self.cfg = cfg or CoreConfig()
+        ic = self.cfg.intercept
+        self.shape = ic.shape
+        self.mode = s.RobotMode.IDLE
+        self.base: s.BaseState | None = None
+        self.arm: s.ArmState | None = None
+        self.flight_id: int | None = None
+        self.flight_chair_x = 0.0
+        self.early_ys: list[float] = []
+        self.early_goal_y: float | None = None
+        self.confident_seen = False
+        self.active: Active | None = None
+        self.last_sent_plan: s.StrokePlan | None = None
+        self.last_goal: s.BaseGoal | None = None
+        self.plan_counter = 0
+        self.plane_x: float | None = None
+        self.lead_s = lead_time(self.shape)
+        q2, _ = solve_shoulder_pitch(self.cfg.nominal_height_m, self.shape, ic)
+        self.nominal_q2 = q2 if q2 is not None else 1.0
+        nominal = np.array([0.0, self.nominal_q2, self.shape.shoulder_yaw_rad, 0.0, self.shape.wrist_yaw_rad,
+                            self.shape.wrist_pitch_rad, 0.0])
+        _, self.ready_q, _, _ = stroke_knots(nominal, np.zeros(7), 0.0, nominal, 10.0, shape=self.shape)
+        self.nominal_offset = rot_z(ic.chair_yaw_rad) @ centre_in_chair(self.shape, 0.0, self.nominal_q2)
+        self.ready_requested_at: float | None = None
+
+    # ---------------------------------------------------------------- inputs
+    def on_mode(self, msg: s.ModeState, now: float) -> Outputs:
+        out = Outputs()
+        if msg.mode == self.mode:
+            return out
+        out.log("mode changed", old=str(self.mode), new=str(msg.mode), source=msg.source)
+        self.mode = msg.mode
+        if msg.mode != s.RobotMode.AUTONOMOUS and self.active is not None and not self.active.triggered:
+            # Not autonomous: drop the stroke before its swing (the driver holds at the move's end).
+            out.log("stroke cancelled: not autonomous", plan_id=self.active.plan_id)
+            self._stop_arm(now, out)
+        return out
+
+    def on_base_state(self, msg: s.BaseState) -> None:
+        self.base = msg
+
+    def on_arm_state(self, msg: s.ArmState) -> Outputs:
+        out = Outputs()
+        self.arm = msg
+        a = self.active
+        if a is not None and msg.plan_id == a.plan_id and msg.status in (s.ArmStatus.REFUSED, s.ArmStatus.SAFE_HOLD,
+                                                                         s.ArmStatus.FAULT):
+            out.log("arm dropped our trajectory", plan_id=a.plan_id, status=str(msg.status), reason=msg.reason)
+            self.active = None
+        return out
+
+    def on_ball_state(self, msg: s.BallState, now: float) -> Outputs:
+        """Early move: toward the ball's lateral position before the predictions are confident."""
+        out = Outputs()
+        if not self._usable(msg.stamp, now, out, "ball state"):
+            return out
+        self._new_flight(msg.flight_id, out)
+        if self.confident_seen or self.base is None:
+            return out
+        self.early_ys.append(msg.position[1])
+        y_ball = float(np.mean(self.early_ys))
+        y = y_ball - float(self.nominal_offset[1])
+        if self.early_goal_y is None or abs(y - self.early_goal_y) > self.cfg.early_goal_min_change_m:
+            self.early_goal_y = y
+            out.goal = self._goal(now, self.flight_chair_x, y, now + 1.5, msg.flight_id)
+            out.log("early move toward the ball's lateral position", flight_id=msg.flight_id, ball_y=round(y_ball, 3),
+                    chair_y=round(y, 3), detections=msg.detections)
+        return out
+
+    def on_prediction(self, msg: s.BallPrediction, now: float) -> Outputs:
+        out = Outputs()
+        if not self._usable(msg.stamp, now, out, "prediction"):
+            return out
+        if not msg.crosses or not msg.confident:
+            return out
+        self._new_flight(msg.flight_id, out)
+        if self.base is None:
+            out.log("no plan: no base state yet", flight_id=msg.flight_id)
+            return out
+        self.confident_seen = True
+        if msg.t_cross <= now:
+            return out
+        a = self.active
+        frozen = a is not None and a.flight_id == msg.flight_id and a.contact is not None and a.frozen
+        ic = self.cfg.intercept
+        c = plan_contact(np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross, self.flight_chair_x, ic)
+        if not c.ok:
+            if not frozen:
+                self._refuse(now, msg, c.reason, out)
+            return out
+        goal_ok = c.t_contact - now > self.cfg.base_cutoff_s
+        if frozen:
+            if goal_ok:
+                self._maybe_goal(now, c, msg.flight_id, out)
+            return out
+        # Can the chair be there in time?
+        d = c.chair[1] - self.base.y
+        need = chair_travel_time(d, self.cfg.chair_accel_mps2, self.cfg.chair_decel_mps2, self.cfg.chair_speed_mps)
+        if goal_ok:
+            self._maybe_goal(now, c, msg.flight_id, out)
+        if need + self.cfg.chair_margin_s > c.t_contact - now:
+            self._refuse(now, msg, f"chair needs {need:.2f} s to move {d:+.2f} m, ball arrives in "
+                         f"{c.t_contact - now:.2f} s", out, c)
+            return out
+        if a is not None and a.contact is not None and a.flight_id == msg.flight_id:
+            moved = float(np.linalg.norm(c.point - a.contact.point))
+            if moved < self.cfg.replan_min_change_m and abs(c.t_contact - a.contact.t_contact) < \
+                    self.cfg.replan_min_change_s:
+                return out
+        self._plan_stroke(now, msg, c, out)
+        return out
+
+    def tick(self, now: float) -> Outputs:
+        """Periodic: hit plane, FROZEN/TRIGGERED transitions, return to the ready pose."""
+        out = Outputs()
+        if self.base is not None:
+            x = self.base.x if self.flight_id is None else self.flight_chair_x
+            plane = x + float(self.nominal_offset[0])
+            if self.plane_x is None or abs(plane - self.plane_x) > 0.05 or self._period_due(now):
+                self.plane_x = plane
+                out.hit_plane = s.HitPlane(stamp=now, plane_x=plane)
+        a = self.active
+        if a is not None and a.contact is not None:
+            if not a.frozen and now >= a.t_trigger - self.cfg.replan_cutoff_s - self.cfg.command_lead_s:
+                a.frozen = True
+                out.plan = self._plan_msg(now, a, s.PlanStatus.FROZEN, "replanning cut-off reached")
+                out.log("stroke frozen", plan_id=a.plan_id, t_trigger=round(a.t_trigger, 4))
+            if not a.triggered and now >= a.t_trigger:
+                a.triggered = True
+                out.plan = self._plan_msg(now, a, s.PlanStatus.TRIGGERED, "swing started")
+                out.log("stroke triggered", plan_id=a.plan_id, t_contact=round(a.contact.t_contact, 4))
+        self._maybe_ready(now, out)
+        return out
+
+    # ---------------------------------------------------------------- internals
+    _last_plane_s: float = -1e9
+
+    def _period_due(self, now: float) -> bool:
+        if now - self._last_plane_s >= 1.0:
+            self._last_plane_s = now
+            return True
+        return False
+
+    def _usable(self, stamp: float, now: float, out: Outputs, what: str) -> bool:
+        if self.mode != s.RobotMode.AUTONOMOUS:
+            return False
+        if now - stamp > self.cfg.prediction_max_age_s:
+            out.log(f"stale {what} ignored", age_ms=round((now - stamp) * 1e3, 1))
+            return False
+        return True
+
+    def _new_flight(self, flight_id: int, out: Outputs) -> None:
+        if flight_id == self.flight_id:
+            return
+        self.flight_id = flight_id
+        self.flight_chair_x = self.base.x if self.base is not None else 0.0
+        self.early_ys = []
+        self.early_goal_y = None
+        self.confident_seen = False
+        self.last_sent_plan = None
+        out.log("new flight", flight_id=flight_id, chair_x=round(self.flight_chair_x, 3))
+
+    def _arm_state_at(self, t: float) -> tuple[F64, F64] | None:
+        """Where the arm will be at ``t``: on our last trajectory, else where the driver says it is."""
+        a = self.active
+        if a is not None:
+            if t <= a.start + a.knots.duration:
+                q, qd, _ = a.knots.evaluate(t - a.start)
+                return q, qd
+            return a.knots.q[-1].copy(), np.zeros(7)
+        if self.arm is None:
+            return None
+        return np.asarray(self.arm.q, dtype=float), np.asarray(self.arm.qd, dtype=float)
+
+    def _plan_stroke(self, now: float, msg: s.BallPrediction, c: Contact, out: Outputs) -> None:
+        t_s = now + self.cfg.command_lead_s
+        state = self._arm_state_at(t_s)
+        if state is None:
+            self._refuse(now, msg, "no arm state yet", out, c)
+            return
+        q0, v0 = state
+        knots, q_start, q_end, why = stroke_knots(q0, v0, t_s, c.q_contact, c.t_contact, shape=self.shape)
+        if not why:
+            why = wam.check_knots(knots)
+        if why:
+            if self.active is not None and self.active.flight_id == msg.flight_id and self.active.contact is not None:
+                out.log("replan not feasible, keeping the current stroke", plan_id=self.active.plan_id, reason=why)
+            else:
+                self._refuse(now, msg, why, out, c)
+            return
+        self.plan_counter += 1
+        prev = self.active
+        self.active = Active(self.plan_counter, msg.flight_id, t_s, knots, c, c.t_contact - self.lead_s,
+                             t_s + knots.duration, q_start, q_end)
+        self.ready_requested_at = None
+        out.command = _command(now, self.plan_counter, t_s, knots)
+        reason = "first plan" if prev is None or prev.flight_id != msg.flight_id or prev.contact is None else (
+            f"prediction moved {np.linalg.norm(c.point - prev.contact.point) * 100:.1f} cm, "
+            f"{(c.t_contact - prev.contact.t_contact) * 1e3:+.1f} ms")
+        out.plan = self._plan_msg(now, self.active, s.PlanStatus.PLANNED, reason)
+        out.log("stroke planned", plan_id=self.plan_counter, flight_id=msg.flight_id, why=reason,
+                contact=[round(float(x), 4) for x in c.point], t_contact=round(c.t_contact, 4),
+                t_trigger=round(self.active.t_trigger, 4), racket_speed=round(out.plan.racket_speed, 2),
+                chair=[round(float(x), 3) for x in c.chair], palm_yaw=round(float(c.q_contact[6]), 3))
+
+    def _plan_msg(self, now: float, a: Active, status: s.PlanStatus, reason: str) -> s.StrokePlan:
+        c = a.contact
+        assert c is not None
+        speed = float(np.linalg.norm(wam.racket_velocity(c.q_contact, joint_velocity_at_contact(self.shape))))
+        return s.StrokePlan(
+            stamp=now, flight_id=a.flight_id, plan_id=a.plan_id, status=status, reason=reason[:200],
+            contact_point=_v3(c.point), t_contact=c.t_contact, t_trigger=a.t_trigger,
+            q_start=_j(a.q_start), q_contact=_j(c.q_contact), q_end=_j(a.q_end), racket_speed=speed,
+            aim_point=self.cfg.intercept.aim_point,
+        )
+
+    def _refuse(self, now: float, msg: s.BallPrediction, reason: str, out: Outputs, c: Contact | None = None) -> None:
+        last = self.last_sent_plan
+        if last is not None and last.status == s.PlanStatus.REFUSED and last.reason == reason[:200] and \
+                last.flight_id == msg.flight_id:
+            return
+        q = _j(self.arm.q) if self.arm is not None else (0.0,) * 7
+        point = _v3(c.point) if c is not None else _v3(msg.point)
+        t_c = c.t_contact if c is not None else msg.t_cross
+        plan = s.StrokePlan(
+            stamp=now, flight_id=msg.flight_id, plan_id=self.plan_counter, status=s.PlanStatus.REFUSED,
+            reason=reason[:200], contact_point=point, t_contact=t_c, t_trigger=t_c - self.lead_s, q_start=q,
+            q_contact=q, q_end=q, racket_speed=0.0, aim_point=self.cfg.intercept.aim_point,
+        )
+        self.last_sent_plan = plan
+        out.plan = plan
+        out.log("stroke refused", flight_id=msg.flight_id, reason=reason, point=list(point))
+
+    def _maybe_goal(self, now: float, c: Contact, flight_id: int, out: Outputs) -> None:
+        g = self.last_goal
+        if g is not None and g.flight_id == flight_id and math.hypot(g.x - c.chair[0], g.y - c.chair[1]) < 0.005:
+            return
+        out.goal = self._goal(now, c.chair[0], c.chair[1], c.t_contact - self.cfg.chair_margin_s, flight_id)
+        out.log("chair goal from the contact geometry", x=round(c.chair[0], 3), y=round(c.chair[1], 3),
+                arrive_by=round(c.t_contact - self.cfg.chair_margin_s, 3))
+
+    def _goal(self, now: float, x: float, y: float, arrive_by: float, flight_id: int) -> s.BaseGoal:
+        g = s.BaseGoal(stamp=now, x=x, y=y, yaw=self.cfg.intercept.chair_yaw_rad, arrive_by=arrive_by,
+                       flight_id=flight_id)
+        self.last_goal = g
+        return g
+
+    def _stop_arm(self, now: float, out: Outputs) -> None:
+        t_s = now + self.cfg.command_lead_s
+        state = self._arm_state_at(t_s)
+        self.active = None
+        if state is None:
+            return
+        knots = brake_knots(state[0], state[1], 0.8)
+        self.plan_counter += 1
+        out.command = _command(now, self.plan_counter, t_s, knots)
+
+    def _maybe_ready(self, now: float, out: Outputs) -> None:
+        if self.mode != s.RobotMode.AUTONOMOUS or self.arm is None:
+            return
+        a = self.active
+        if a is not None and now < a.t_end + (self.cfg.ready_delay_s if a.contact is not None else 0.0):
+            return
+        if self.arm.status not in (s.ArmStatus.HOLDING, s.ArmStatus.SAFE_HOLD):
+            return
+        if float(np.max(np.abs(np.asarray(self.arm.q) - self.ready_q))) < self.cfg.ready_tolerance_rad:
+            return
+        if self.ready_requested_at is not None and now - self.ready_requested_at < 1.0:
+            return
+        t_s = now + self.cfg.command_lead_s
+        knots = move_knots(np.asarray(self.arm.q, dtype=float), np.zeros(7), self.ready_q, self.shape)
+        if wam.check_knots(knots):
+            return
+        self.plan_counter += 1
+        self.active = Active(self.plan_counter, self.flight_id or 0, t_s, knots, None, t_s, t_s + knots.duration,
+                             self.ready_q.copy(), self.ready_q.copy())
+        self.ready_requested_at = now
+        out.command = _command(now, self.plan_counter, t_s, knots)
+        out.log("arm to the ready pose", plan_id=self.plan_counter, duration_s=round(knots.duration, 3))
+
+
+def _v3(v: Any) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _j(q: Any) -> tuple[float, float, float, float, float, float, float]:
+    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(q[4]), float(q[5]), float(q[6]))
+
+
+def _command(now: float, plan_id: int, start: float, k: wam.Knots) -> s.ArmCommand:
+    pts = tuple(
+        s.JointTrajectoryPoint.model_construct(t=float(k.t[i]), q=_j(k.q[i]), qd=_j(k.qd[i]), qdd=_j(k.qdd[i]))
+        for i in range(len(k.t))
+    )
+    return s.ArmCommand(stamp=now, plan_id=plan_id, start=start, points=pts)
