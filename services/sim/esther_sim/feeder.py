@@ -1,0 +1,235 @@
+"""Feeders (a ball launcher, a human) and the scenarios that place them, as copyable YAML files.
+
+A scenario says where the ball is fed from, how (distributions of release point, speed, elevation,
+azimuth and spin), onto which surface in which hall, and the figures it should reproduce
+(``reference``, from REFERENCE.md). Load one by name (``court-8m``: the package's
+``scenarios/court-8m.yaml``) or by path; a bad file raises ConfigError naming the file and field.
+
+Aim: the feeder points at the robot's nominal forehand contact point in the hitting plane,
+``(plane_x, y_c(aim_height_m))`` (see reach.py); the azimuth distribution is about that aim.
+Directions: elevation above the horizontal; spin ``topspin_rps`` about the horizontal axis across
+the ball's path (positive: topspin, the ball dips), ``sidespin_rps`` about the vertical (positive:
+counter-clockwise seen from above).
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from esther_shared.config import ConfigError, read_mapping, validate
+from esther_sim.ball import Air, BallFlight, BallParams, FlightEventKind, FlightSettings
+from esther_sim.bounce import Hall, court_hall, lab_hall, surface
+from esther_sim.reach import nominal_contact_y
+
+Venue = Literal["court", "lab"]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class Dist(_Model):
+    """A scalar distribution: normal, or Student-t with ``dof`` degrees of freedom (heavier tails),
+    scaled so that its standard deviation is ``std``; optionally clipped to [min, max]."""
+
+    mean: float = 0.0
+    std: float = Field(default=0.0, ge=0.0)
+    dof: float | None = Field(default=None, gt=2.0, description="Student-t degrees of freedom; none: normal")
+    min: float | None = None
+    max: float | None = None
+
+    @model_validator(mode="after")
+    def _bounds(self) -> Dist:
+        if self.min is not None and self.max is not None and self.min > self.max:
+            raise ValueError("min must not exceed max")
+        return self
+
+    def sample(self, rng: np.random.Generator) -> float:
+        if self.std == 0.0:
+            x = self.mean
+        elif self.dof is None:
+            x = self.mean + self.std * float(rng.standard_normal())
+        else:
+            x = self.mean + self.std * math.sqrt((self.dof - 2.0) / self.dof) * float(rng.standard_t(self.dof))
+        lo = -math.inf if self.min is None else self.min
+        hi = math.inf if self.max is None else self.max
+        return float(min(max(x, lo), hi))
+
+
+class ReleasePoint(_Model):
+    x: Dist
+    y: Dist = Dist()
+    z: Dist
+
+
+class FeederSpec(_Model):
+    kind: Literal["launcher", "human"]
+    position_m: ReleasePoint
+    speed_mps: Dist
+    elevation_deg: Dist
+    azimuth_deg: Dist = Field(default=Dist(), description="about the aim at the nominal contact point")
+    topspin_rps: Dist = Dist()
+    sidespin_rps: Dist = Dist()
+    aim_height_m: float = Field(default=1.36, gt=0.0, lt=3.0)
+    interval_s: float = Field(default=6.0, gt=0.5, description="time between launches")
+
+
+class AirSpec(_Model):
+    density_kg_m3: float = Field(default=1.225, gt=0.5, lt=1.5)
+    wind_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class Reference(_Model):
+    """The figures the scenario should reproduce (REFERENCE.md); absent ones are not compared."""
+
+    distance_m: float | None = None
+    launch_speed_mps: float | None = None
+    lateral_iqr_m: float | None = None
+    lateral_std_m: float | None = None
+    height_mean_m: float | None = None
+    height_std_m: float | None = None
+    time_min_s: float | None = None
+    time_max_s: float | None = None
+    time_mode_s: float | None = None
+    share_needing_move: float | None = None
+    hit_rate: float | None = None
+    success_rate: float | None = None
+
+
+class Scenario(_Model):
+    name: str = Field(min_length=1, max_length=64)
+    description: str = ""
+    venue: Venue
+    surface: str = "indoor_hard"
+    plane_x_m: float = Field(default=0.0, description="the hitting plane x = plane_x_m through the robot's centre")
+    ball_variation: bool = Field(default=True, description="draw each ball's mass, size and drag (ITF ranges)")
+    air: AirSpec = AirSpec()
+    feeder: FeederSpec
+    reference: Reference = Reference()
+
+    @model_validator(mode="after")
+    def _check(self) -> Scenario:
+        surface(self.surface)  # ValueError naming the known surfaces
+        if self.feeder.position_m.x.mean <= self.plane_x_m:
+            raise ValueError("the feeder must stand beyond the hitting plane (x > plane_x_m)")
+        return self
+
+    @property
+    def feeder_x_m(self) -> float:
+        return self.feeder.position_m.x.mean
+
+    def hall(self) -> Hall:
+        s = surface(self.surface)
+        return court_hall(s) if self.venue == "court" else lab_hall(s, self.feeder_x_m)
+
+    def air_model(self) -> Air:
+        return Air(density_kg_m3=self.air.density_kg_m3, wind_mps=self.air.wind_mps)
+
+
+def scenario_names() -> list[str]:
+    root = resources.files("esther_sim") / "scenarios"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A packaged scenario by name (``court-8m``) or a YAML/JSON file by path."""
+    text = str(name_or_path)
+    path = Path(text)
+    if not (path.suffix in (".yaml", ".yml", ".json") or "/" in text or path.exists()):
+        names = scenario_names()
+        if text not in names:
+            raise ConfigError(text, "<scenario>", f"no such scenario; known: {', '.join(names)}")
+        path = Path(str(resources.files("esther_sim") / "scenarios" / f"{text}.yaml"))
+    return validate(Scenario, read_mapping(path), str(path))
+
+
+class Launch(_Model):
+    """One fed ball: its release state and the ball's properties."""
+
+    trial: int = Field(ge=0)
+    t: float
+    position: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    spin: tuple[float, float, float]
+    speed_mps: float
+    elevation_rad: float
+    azimuth_rad: float = Field(description="heading of the launch in the world frame (pi: toward -x)")
+    mass_kg: float
+    radius_m: float
+    drag_coefficient: float
+    lift_scale: float
+
+    def ball(self) -> BallParams:
+        return BallParams(mass_kg=self.mass_kg, radius_m=self.radius_m, drag_coefficient=self.drag_coefficient,
+                          lift_scale=self.lift_scale)
+
+
+class Feeder:
+    """Draws launches from a scenario's feeder with its own random generator."""
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator) -> None:
+        self.scenario = scenario
+        self.spec = scenario.feeder
+        self.rng = rng
+        self._trial = 0
+
+    def launch(self, t: float) -> Launch:
+        sp, rng = self.spec, self.rng
+        p = np.array([sp.position_m.x.sample(rng), sp.position_m.y.sample(rng), sp.position_m.z.sample(rng)])
+        aim_y = nominal_contact_y(sp.aim_height_m)
+        heading = math.atan2(aim_y - p[1], self.scenario.plane_x_m - p[0]) + math.radians(sp.azimuth_deg.sample(rng))
+        el = math.radians(sp.elevation_deg.sample(rng))
+        speed = max(sp.speed_mps.sample(rng), 0.1)
+        d = np.array([math.cos(el) * math.cos(heading), math.cos(el) * math.sin(heading), math.sin(el)])
+        top_axis = np.array([-math.sin(heading), math.cos(heading), 0.0])  # z x (horizontal heading)
+        spin = (2.0 * math.pi) * (sp.topspin_rps.sample(rng) * top_axis + sp.sidespin_rps.sample(rng) * np.array(
+            [0.0, 0.0, 1.0]))
+        ball = BallParams.sample(rng) if self.scenario.ball_variation else BallParams()
+        v = speed * d
+        self._trial += 1
+        return Launch(trial=self._trial, t=t, position=_v(p), velocity=_v(v), spin=_v(spin), speed_mps=speed,
+                      elevation_rad=el, azimuth_rad=heading, mass_kg=ball.mass_kg, radius_m=ball.radius_m,
+                      drag_coefficient=ball.drag_coefficient, lift_scale=ball.lift_scale)
+
+
+def _v(a: np.ndarray) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+class PlaneTruth(_Model):
+    """Where and when the fed ball (untouched) crosses the hitting plane."""
+
+    t: float = Field(description="court-clock time of the crossing, s")
+    time_from_launch_s: float
+    y: float
+    z: float
+    velocity: tuple[float, float, float]
+    bounces_before: int = Field(ge=0)
+
+
+def flight_for(launch: Launch, scenario: Scenario, watch: tuple[float, ...] = ()) -> BallFlight:
+    """The ball's flight from ``launch`` in the scenario's hall and air."""
+    planes = tuple(sorted({scenario.plane_x_m, *watch}))
+    return BallFlight(launch.t, launch.position, launch.velocity, launch.spin, ball=launch.ball(),
+                      hall=scenario.hall(), air=scenario.air_model(), settings=FlightSettings(watch_planes_x=planes))
+
+
+def plane_truth(launch: Launch, scenario: Scenario, horizon_s: float = 8.0) -> PlaneTruth | None:
+    """The untouched ball's first crossing of the hitting plane (toward -x); None if it never gets there."""
+    f = flight_for(launch, scenario)
+    bounces = 0
+    for ev in f.advance(launch.t + horizon_s):
+        if ev.kind == FlightEventKind.BOUNCE:
+            bounces += 1
+        elif ev.kind == FlightEventKind.CROSS_X and ev.plane_x == scenario.plane_x_m and ev.velocity_in[0] < 0.0:
+            return PlaneTruth(t=ev.t, time_from_launch_s=ev.t - launch.t, y=ev.position[1], z=ev.position[2],
+                              velocity=ev.velocity_in, bounces_before=bounces)
+        elif ev.kind in (FlightEventKind.NET, FlightEventKind.WALL, FlightEventKind.SETTLE, FlightEventKind.TIMEOUT):
+            return None
+    return None
