@@ -213,6 +213,15 @@ def unpack_points(scan: LidarScan) -> NDArray[np.float32]:
     return np.frombuffer(raw, dtype="<f4").reshape(-1, 3)
 
 
+def _min_into(best: F64, rows: NDArray[np.intp], values: F64) -> None:
+    """best[rows[i]] = min(best[rows[i]], values[i]) for rows sorted ascending (np.nonzero's order)."""
+    if len(rows) == 0:
+        return
+    starts = np.flatnonzero(np.concatenate(([True], rows[1:] != rows[:-1])))
+    r = rows[starts]
+    best[r] = np.minimum(best[r], np.minimum.reduceat(values, starts, axis=0))
+
+
 class LidarModel:
     """Casts a revolution's beams against a :class:`HallMap`."""
 
@@ -227,7 +236,11 @@ class LidarModel:
         self._cos_el = np.broadcast_to(np.cos(el), (p.columns, p.rings)).reshape(-1)
         self._sin_el = np.broadcast_to(np.sin(el), (p.columns, p.rings)).reshape(-1)
         self._az = np.repeat(az, p.rings)
-        self._frac = np.repeat(np.arange(p.columns) / p.columns, p.rings)
+        self._col_az = az
+        self._col_frac = np.arange(p.columns) / p.columns
+        self._tan_el = np.tan(el)
+        self._cos_el_ring = np.cos(el)
+        # unit beam directions in the sensor frame, (columns x rings, 3), firing order
         self.directions = np.column_stack((self._cos_el * np.cos(self._az), self._cos_el * np.sin(self._az),
                                            self._sin_el))
         pa = np.array([q.a for q in hall.panels], dtype=float).reshape(-1, 2)
@@ -246,56 +259,73 @@ class LidarModel:
     def period_s(self) -> float:
         return 1.0 / self.params.rate_hz
 
-    def ranges(self, origins: F64, dirs: F64) -> F64:
-        """True range of each beam (inf: no return) from world ``origins`` (N,3) along unit ``dirs``."""
+    def ranges(self, origins: F64, headings: F64) -> F64:
+        """True ranges (columns, rings) of the beams (inf: no return) fired from each column's world
+        origin (columns, 3) at its world heading (columns,).
+
+        Every surface is vertical or horizontal and a column's rings share their origin, so the
+        intersections are found in the plane once per column (horizontal distance t) and each
+        ring only checks the height it reaches there, oz + t tan(elevation).
+        """
         p = self.params
-        n = len(dirs)
-        best = np.full(n, np.inf)
-        ox, oy, oz = origins[:, 0:1], origins[:, 1:2], origins[:, 2:3]
-        dx, dy, dz = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
-        lo = p.min_range_m
+        cols = len(headings)
+        tan = self._tan_el
+        hx, hy = np.cos(headings)[:, None], np.sin(headings)[:, None]
+        ox, oy, oz = origins[:, 0:1], origins[:, 1:2], origins[:, 2]
+        lo = p.min_range_m * self._cos_el_ring  # the blanking range as a horizontal distance, per ring
+        best = np.full((cols, p.rings), np.inf)
+
+        def rings_hit(ci: NDArray[np.intp], t: F64, bottom: F64, top: F64, prob: F64 | None) -> None:
+            """Candidates (column ci, horizontal distance t): which rings pass between bottom and top."""
+            z = oz[ci, None] + t[:, None] * tan[None, :]
+            ok = (z >= bottom[:, None]) & (z <= top[:, None]) & (t[:, None] > lo[None, :])
+            if prob is not None:
+                ok &= self._rng.random(ok.shape) < prob[:, None]
+            _min_into(best, ci, np.where(ok, t[:, None], np.inf))
+
         if len(self._pa):
             ex, ey = self._pe[:, 0], self._pe[:, 1]
-            wx, wy = self._pa[:, 0] - ox, self._pa[:, 1] - oy  # (n, P)
-            den = dx * ey - dy * ex
-            with np.errstate(divide="ignore", invalid="ignore"):  # parallel beams: nan/inf, no hit
-                t = (wx * ey - wy * ex) / den
-                s = (wx * dy - wy * dx) / den
-                z = oz + t * dz
-                bottom = self._pbot[:, 0] + s * (self._pbot[:, 1] - self._pbot[:, 0])
-                top = self._ptop[:, 0] + s * (self._ptop[:, 1] - self._ptop[:, 0])
-                ok = (t > lo) & (s >= 0.0) & (s <= 1.0) & (z >= bottom) & (z <= top)
-            porous = self._pprob < 1.0
-            if porous.any():
-                ok &= ~porous | (self._rng.random(ok.shape) < self._pprob)
-            best = np.minimum(best, np.where(ok, t, np.inf).min(axis=1))
+            wx, wy = self._pa[:, 0] - ox, self._pa[:, 1] - oy  # (cols, P)
+            den = hx * ey - hy * ex
+            den = np.where(np.abs(den) < 1e-12, 1e-12, den)  # parallel: the hit lands far out of range
+            t = (wx * ey - wy * ex) / den
+            s = (wx * hy - wy * hx) / den
+            ci, k = np.nonzero((t > 0.0) & (s >= 0.0) & (s <= 1.0))
+            sk = s[ci, k]
+            bottom = self._pbot[k, 0] + sk * (self._pbot[k, 1] - self._pbot[k, 0])
+            top = self._ptop[k, 0] + sk * (self._ptop[k, 1] - self._ptop[k, 0])
+            prob = self._pprob[k] if (self._pprob < 1.0).any() else None
+            rings_hit(ci, t[ci, k], bottom, top, prob)
         if len(self._cc):
             fx, fy = ox - self._cc[:, 0], oy - self._cc[:, 1]
-            a = dx * dx + dy * dy
-            b = fx * dx + fy * dy
-            c = fx * fx + fy * fy - self._cr * self._cr
-            disc = b * b - a * c
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
-                z = oz + t * dz
-                ok = (disc >= 0.0) & (a > 1e-12) & (t > lo) & (z >= self._cz[:, 0]) & (z <= self._cz[:, 1])
-            best = np.minimum(best, np.where(ok, t, np.inf).min(axis=1))
+            b = fx * hx + fy * hy
+            disc = b * b - (fx * fx + fy * fy - self._cr * self._cr)
+            t = -b - np.sqrt(np.maximum(disc, 0.0))
+            ci, k = np.nonzero((disc >= 0.0) & (t > 0.0))
+            rings_hit(ci, t[ci, k], self._cz[k, 0], self._cz[k, 1], None)
         if len(self._bmin):
-            o = origins[:, None, :]
-            d = dirs[:, None, :]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t1 = (self._bmin[None] - o) / d
-                t2 = (self._bmax[None] - o) / d
-            tmin = np.nan_to_num(np.minimum(t1, t2), nan=-np.inf).max(axis=2)
-            tmax = np.nan_to_num(np.maximum(t1, t2), nan=np.inf).min(axis=2)
-            ok = (tmax >= tmin) & (tmin > lo)
-            best = np.minimum(best, np.where(ok, tmin, np.inf).min(axis=1))
-        down = dirs[:, 2] < -1e-9
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tf = np.where(down, (self.hall.floor_z_m - origins[:, 2]) / dirs[:, 2], np.inf)
-        best = np.minimum(best, np.where(tf > lo, tf, np.inf))
-        best[best > p.max_range_m] = np.inf
-        return best
+            sx = np.where(np.abs(hx) < 1e-12, 1e-12, hx)
+            sy = np.where(np.abs(hy) < 1e-12, 1e-12, hy)
+            ax1, ax2 = (self._bmin[:, 0] - ox) / sx, (self._bmax[:, 0] - ox) / sx
+            ay1, ay2 = (self._bmin[:, 1] - oy) / sy, (self._bmax[:, 1] - oy) / sy
+            t_in = np.maximum(np.minimum(ax1, ax2), np.minimum(ay1, ay2))
+            t_out = np.minimum(np.maximum(ax1, ax2), np.maximum(ay1, ay2))
+            ci, k = np.nonzero((t_in <= t_out) & (t_out > 0.0))
+            st = np.where(np.abs(tan) < 1e-12, 1e-12, tan)[None, :]
+            az1 = (self._bmin[k, 2][:, None] - oz[ci, None]) / st
+            az2 = (self._bmax[k, 2][:, None] - oz[ci, None]) / st
+            entry = np.maximum(t_in[ci, k][:, None], np.minimum(az1, az2))
+            leave = np.minimum(t_out[ci, k][:, None], np.maximum(az1, az2))
+            ok = (entry <= leave) & (entry > lo[None, :])
+            _min_into(best, ci, np.where(ok, entry, np.inf))
+        down = self._tan_el < -1e-12
+        if down.any():
+            tf = (self.hall.floor_z_m - origins[:, 2:3]) / np.where(down, self._tan_el, -1.0)[None, :]
+            tf = np.where(down[None, :] & (tf > lo[None, :]), tf, np.inf)
+            best = np.minimum(best, tf)
+        r = best / self._cos_el_ring[None, :]
+        r[r > p.max_range_m] = np.inf
+        return r
 
     def scan(self, pose_start: tuple[float, float, float], pose_end: tuple[float, float, float],
              ) -> NDArray[np.float32]:
@@ -304,16 +334,14 @@ class LidarModel:
         p = self.params
         x0, y0, yaw0 = pose_start
         x1, y1, yaw1 = pose_end
-        f = self._frac
+        f = self._col_frac
         dyaw = math.remainder(yaw1 - yaw0, 2.0 * math.pi)
         yaw = yaw0 + f * dyaw
         cx, cy = x0 + f * (x1 - x0), y0 + f * (y1 - y0)
         mx, my, mz = p.mount_xyz_m
         cyaw, syaw = np.cos(yaw), np.sin(yaw)
         origins = np.column_stack((cx + cyaw * mx - syaw * my, cy + syaw * mx + cyaw * my, np.full_like(f, mz)))
-        heading = yaw + p.mount_yaw_rad + self._az
-        dirs = np.column_stack((self._cos_el * np.cos(heading), self._cos_el * np.sin(heading), self._sin_el))
-        r = self.ranges(origins, dirs)
+        r = self.ranges(origins, yaw + p.mount_yaw_rad + self._col_az).reshape(-1)
         hit = np.isfinite(r)
         measured = r[hit] + self._rng.normal(0.0, p.range_noise_m, int(hit.sum()))
         return (self.directions[hit] * measured[:, None]).astype(np.float32)
