@@ -1,0 +1,128 @@
+"""The simulated stereo camera: the simulated court's renderer, following the world's truth.
+
+The world publishes ``SimTruth`` at ~250 Hz (``keys.sim_truth``); the node hands every sample to
+``feed()`` (the harness or a benchmark may call it directly). A frame asked for at court time
+``t`` is exposed over ``[t - exposure, t]``, so the truth covering it has already arrived; its
+capture stamp is the middle of that exposure. The ball's path inside the exposure is
+interpolated between truth samples (ballistic from the nearest earlier one when the next has
+not arrived), so motion blur follows the true path.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from bisect import bisect_right
+from collections import deque
+from pathlib import Path
+from typing import ClassVar, Literal
+
+import numpy as np
+
+from esther_camera_rig.camera import CameraError, StereoCamera, StereoFrame, split_side_by_side
+from esther_camera_rig.settings import SimCameraSettings
+from esther_shared.court import GRAVITY_MPS2
+from esther_shared.geometry import Pose
+from esther_shared.schemas import SimTruth
+from esther_sim import render
+
+_G = np.array([0.0, 0.0, -GRAVITY_MPS2])
+# Truth older than this (s) no longer says where the ball is: it is treated as not visible.
+_MAX_EXTRAPOLATION_S = 0.02
+
+
+def person_walking(t: float) -> tuple[float, float]:
+    """A person pacing 4 m back and forth beside the court at 1.2 m/s."""
+    phase = (1.2 * t) % 8.0
+    return 2.5, -3.0 + (phase if phase < 4.0 else 8.0 - phase)
+
+
+class SimCamera(StereoCamera):
+    pacing: ClassVar[Literal["device", "timer"]] = "timer"
+
+    def __init__(self, settings: SimCameraSettings, rig_id: str, seed: int = 0) -> None:
+        super().__init__(settings.resolution, settings.fps)
+        self.settings = settings
+        try:
+            rigs = render.load_rigs(settings.layout)
+        except (OSError, ValueError) as exc:
+            raise CameraError(f"simulated rig layout {settings.layout!r}: {exc}") from None
+        match = [r for r in rigs if r.id == rig_id]
+        if not match:
+            raise CameraError(f"layout {settings.layout!r} has no rig {rig_id!r} (has {[r.id for r in rigs]})")
+        self.rig = match[0]
+        self.seed = seed
+        self.exposure_ms = settings.exposure_ms
+        self.renderer: render.StereoRenderer | None = None
+        self._truth: deque[tuple[float, np.ndarray, np.ndarray, bool]] = deque(maxlen=128)
+        self._seq = 0
+        self._conf_dir: tempfile.TemporaryDirectory[str] | None = None
+        self.distractors: list[render.Distractor] = []
+        if settings.person:
+            self.distractors.append(render.Person(person_walking))
+        if settings.distractor:
+            self.distractors.append(render.OrangeObject((6.0, 3.5)))
+
+    # --- what a real rig gets from its files
+    def calibration_file(self) -> Path:
+        """The rig's ZED calibration file, written as the simulated camera's factory file."""
+        from esther_sim.zedconf import write_zed_conf
+
+        if self._conf_dir is None:
+            self._conf_dir = tempfile.TemporaryDirectory(prefix="esther-simzed-")
+        path = Path(self._conf_dir.name) / f"SN{self.rig.serial}.conf"
+        write_zed_conf(self.rig, path)
+        return path
+
+    def true_pose(self) -> Pose:
+        return self.rig.pose
+
+    # --- truth
+    def feed(self, truth: SimTruth) -> None:
+        if self._truth and truth.stamp <= self._truth[-1][0]:
+            return
+        self._truth.append((truth.stamp, np.asarray(truth.ball_position, dtype=float),
+                            np.asarray(truth.ball_velocity, dtype=float), truth.ball_in_play))
+
+    def ball_at(self, t: float) -> tuple[np.ndarray, bool]:
+        tr = self._truth
+        if not tr:
+            return np.zeros(3), False
+        stamps = [s[0] for s in tr]
+        i = bisect_right(stamps, t)
+        if i == 0:
+            s0, p0, v0, vis = tr[0]
+            dt = t - s0
+        elif i < len(tr):
+            (s0, p0, v0, vis), (s1, p1, v1, vis1) = tr[i - 1], tr[i]
+            # Cubic Hermite between two samples: exact for a ballistic arc over a few ms.
+            h = s1 - s0
+            u = (t - s0) / h
+            h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+            return h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1, vis and vis1
+        else:
+            s0, p0, v0, vis = tr[-1]
+            dt = t - s0
+        if abs(dt) > _MAX_EXTRAPOLATION_S:
+            return p0, False
+        return p0 + v0 * dt + 0.5 * _G * dt * dt, vis
+
+    # --- camera
+    def connect(self) -> None:
+        if self.renderer is None:
+            self.renderer = render.StereoRenderer(self.rig, self.resolution, seed=self.seed)
+        self._connected = True
+
+    def close(self) -> None:
+        self._connected = False
+
+    def grab(self, t_request: float | None = None) -> StereoFrame:
+        self._require()
+        if t_request is None:
+            raise CameraError("a simulated camera captures at a court time: pass t_request")
+        assert self.renderer is not None
+        exp_s = self.settings.exposure_ms / 1000.0
+        t_capture = t_request - exp_s / 2.0
+        frame = self.renderer.render(t_capture, self.ball_at, exp_s, self.distractors)
+        left, right = split_side_by_side(frame)
+        self._seq += 1
+        return StereoFrame(left, right, t_capture, self._seq, self.settings.exposure_ms)
