@@ -43,7 +43,7 @@ def test_node_publishes_state_and_prediction_at_its_rate_for_the_strategizers_pl
     stamps = np.array([p.stamp for p in preds])
     assert np.allclose(np.diff(stamps), 0.01, atol=1e-9)  # 100 Hz
     assert not preds[-1].crosses  # it has passed the plane by now
-    last = min(preds, key=lambda p: abs(p.stamp - (tc - 0.08)))
+    last = min(preds, key=lambda p: abs(p.stamp - (tc - 0.04)))
     assert last.plane_x == 1.0 and last.crosses
     assert abs(last.t_cross - tc) < 0.03 and np.hypot(*(np.array(last.point[1:]) - pc[1:])) < 0.1
     assert last.confident

@@ -29,7 +29,7 @@ def _vec3(v: np.ndarray) -> s.Vec3:
 
 def fix_of(msg: s.BallDetection) -> Fix:
     return Fix(msg.rig_id, msg.seq, msg.stamp, np.array(msg.position, dtype=float),
-               np.array(msg.covariance, dtype=float))
+               np.array(msg.covariance, dtype=float), msg.depth)
 
 
 def ball_state(fusion: Fusion, t: float) -> s.BallState | None:

@@ -61,6 +61,10 @@ class TrackSettings(BaseModel):
     min_detections_confident: int = Field(default=_T.min_detections_confident, ge=1)
     confident_point_std_m: float = Field(default=_T.confident_point_std_m, gt=0.0)
     confident_time_std_s: float = Field(default=_T.confident_time_std_s, gt=0.0)
+    # Rig errors no rig covariance contains (calibration ~1 cm / 0.2 deg, clock ~2 ms): per axis.
+    rig_position_std_m: float = Field(default=_T.rig_position_std_m, ge=0.0, le=1.0)
+    rig_rotation_std_rad: float = Field(default=_T.rig_rotation_std_rad, ge=0.0, le=0.1)
+    rig_clock_std_s: float = Field(default=_T.rig_clock_std_s, ge=0.0, le=0.1)
 
     def tracker_config(self) -> TrackerConfig:
         return TrackerConfig(
@@ -69,6 +73,8 @@ class TrackSettings(BaseModel):
             init_rifle_spin_std_radps=self.init_rifle_spin_std_radps, gap_s=self.gap_s,
             history_s=self.history_s, min_detections_confident=self.min_detections_confident,
             confident_point_std_m=self.confident_point_std_m, confident_time_std_s=self.confident_time_std_s,
+            rig_position_std_m=self.rig_position_std_m, rig_rotation_std_rad=self.rig_rotation_std_rad,
+            rig_clock_std_s=self.rig_clock_std_s,
         )
 
 

@@ -34,6 +34,7 @@ class Fix:
     stamp: float
     z: F64  # (3,) position, m
     R: F64  # (3, 3) covariance, m^2
+    depth: float | None = None  # distance along the rig's optical axis, m (scales its aim error)
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,12 @@ class TrackerConfig:
     min_detections_confident: int = 8
     confident_point_std_m: float = 0.06  # 3 sigma of the worst direction inside the 0.20 m head
     confident_time_std_s: float = 0.05
+    # What a rig's own covariance cannot know: its calibration (AprilTag pose: ~1 cm and 0.2 deg,
+    # per axis / sqrt 3) and its clock offset (~2 ms, i.e. 1.6 cm along an 8 m/s flight).
+    rig_position_std_m: float = 0.006
+    rig_rotation_std_rad: float = 0.002
+    rig_clock_std_s: float = 0.002
+    default_depth_m: float = 8.0  # for a fix that does not say how far its rig is
 
 
 @dataclass
@@ -181,7 +188,9 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
         g, bounces = predict(tr.g, fix.stamp - tr.t, model, noise)
         tr.g, tr.t = g, max(tr.t, fix.stamp)
         tr.bounced = tr.bounced or bounces > 0
-        res = update(g, fix.z, fix.R, cfg.gate_nis)
+        v = g.x[3:6]
+        R = fix.R + (cfg.rig_clock_std_s**2) * np.outer(v, v)
+        res = update(g, fix.z, R, cfg.gate_nis)
         if res.accepted:
             tr.g = res.g
             tr.detections += 1
@@ -303,6 +312,7 @@ class Fusion:
             self.counts.too_old += 1
             return False
         self._seen.add(key)
+        fix = self._with_rig_floor(fix)
         if fix.stamp >= self.newest:
             self._hist.append(_Entry(fix, self.state.copy()))
             self._stamps.append(fix.stamp)
@@ -320,6 +330,13 @@ class Fusion:
                 self.counts.replayed += 1
         self._prune()
         return True
+
+    def _with_rig_floor(self, fix: Fix) -> Fix:
+        """The fix's covariance plus its rig's calibration uncertainty (isotropic: aim unknown)."""
+        c = self.cfg
+        d = fix.depth if fix.depth is not None else c.default_depth_m
+        floor = c.rig_position_std_m**2 + 2.0 * (d * c.rig_rotation_std_rad) ** 2
+        return replace(fix, R=fix.R + floor * np.eye(3))
 
     def _prune(self) -> None:
         cut = self.newest - self.cfg.history_s
