@@ -55,10 +55,23 @@ def test_step_jacobian_matches_numerical_including_across_a_bounce(x0: np.ndarra
     assert np.allclose(r.J, Jn, atol=2e-5 if h > 0.01 else 1e-6)
 
 
-def test_bounce_map_parameter_jacobian_matches_numerical() -> None:
-    p0 = np.array([M.restitution, M.friction_a, M.friction_b])
-    _, _, Gp = bounce_map(LANDING, M)
-    assert np.allclose(Gp, numjac(lambda p: bounce_map(LANDING, M, p)[0], p0), atol=1e-7)
+def test_bounce_reproduces_esthers_court_multipliers_and_spin_physics() -> None:
+    x = np.array([0.0, 0.0, M.radius, -4.5, -0.6, -7.4, 0.0, 0.0, 0.0])  # a court-8m landing
+    y, _, _ = bounce_map(x, M)
+    assert y[3] / x[3] == pytest.approx(0.51, abs=0.04)  # along: ESTHER 0.49
+    assert y[4] / x[4] == pytest.approx(0.51, abs=0.04)  # lateral: 0.54
+    assert y[5] / -x[5] == pytest.approx(0.71)
+    assert y[7] < 0.0  # friction leaves it with topspin
+    flat = np.array([0.0, 0.0, M.radius, -8.0, 0.0, -3.0, 0.0, 0.0, 0.0])
+    top, back = flat.copy(), flat.copy()
+    top[7], back[7] = -150.0, 150.0
+    v_top, v_flat, v_back = (bounce_map(s, M)[0][3] for s in (top, flat, back))
+    assert v_top <= v_flat <= v_back  # topspin keeps its pace, slice checks up
+    for s in (top, flat, back):  # energy never increases (translation + spin, per unit mass)
+        out = bounce_map(s, M)[0]
+        def energy(q: np.ndarray) -> float:
+            return float(q[3:6] @ q[3:6] + M.inertia_factor * M.radius**2 * q[6:9] @ q[6:9])
+        assert energy(out) <= energy(s)
 
 
 def test_bounce_timing_and_rebound_are_exact_without_air() -> None:
@@ -97,7 +110,7 @@ def test_ekf_covariance_matches_monte_carlo_through_a_bounce() -> None:
     rng = np.random.default_rng(3)
     P0 = np.diag([0.01**2] * 3 + [0.05**2] * 3 + [10.0**2] * 3)
     x0 = np.array([4.0, 0.2, 0.6, -7.0, 0.3, -1.0, 0.0, -80.0, 0.0])
-    m = BallModel(restitution_std=0.0, friction_a_std=0.0, friction_b_std=0.0, spin_after_bounce_std=0.0)
+    m = BallModel(restitution_std=0.0, friction_std=0.0, grip_share_std=0.0, spin_after_bounce_std=0.0)
     noise = NoiseModel(accel_psd=1e-12, spin_psd=0.0)
     g, bounces = predict(Gaussian(x0, P0), 0.3, m, noise)
     assert bounces == 1
@@ -144,7 +157,7 @@ def test_rollout_crossing_covariance_matches_monte_carlo() -> None:
     rng = np.random.default_rng(5)
     P0 = np.diag([0.02**2] * 3 + [0.1**2] * 3 + [5.0**2] * 3)
     x0 = np.array([8.5, 0.2, 1.0, -7.5, 0.2, 4.0, 0.0, -60.0, 0.0])
-    m = BallModel(restitution_std=0.0, friction_a_std=0.0, friction_b_std=0.0, spin_after_bounce_std=0.0)
+    m = BallModel(restitution_std=0.0, friction_std=0.0, grip_share_std=0.0, spin_after_bounce_std=0.0)
     noise = NoiseModel(accel_psd=1e-12, spin_psd=0.0)
     c = rollout(Gaussian(x0, P0), 0.5, m, noise)
     assert c.crosses and c.bounces == 1

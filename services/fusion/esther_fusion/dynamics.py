@@ -45,23 +45,25 @@ class BallModel:
     # 0.5 rho A r (C_L/S) / m with C_L/S ~ 1/(1+2S) ~ 0.6 at S ~ 0.3, dimensionless per rad.
     k_lift: float = 0.5 * _RHO * _AREA * _R * 0.6 / _M
     radius: float = _R
-    # Bounce: v_z+ = -e v_z-; v_t+ = a v_t- + b r (w x n)_t; spin leaves rolling with v_t+.
-    # e: ITF drop test 0.73-0.76, lower at court speeds; a, b: the rolling-exit values of a
-    # hollow sphere (1/(1+2/3), (2/3)/(1+2/3)); the stds cover ESTHER's fitted multipliers.
-    restitution: float = 0.72
-    restitution_std: float = 0.05
-    friction_a: float = 0.60
-    friction_a_std: float = 0.08
-    friction_b: float = 0.40
-    friction_b_std: float = 0.15
-    spin_after_bounce_std: float = 40.0  # rad/s: the exit spin is rolling only approximately
+    # Bounce (Cross 2002/2005): v_z+ = -e v_z-; friction (coefficient mu, at most mu times the
+    # normal impulse) acts against the contact point's slip c = v_t + w x (0, 0, -r); a ball whose
+    # slip friction could stop grips, losing ``grip_share`` of c from v_t. e 0.71 and mu 0.18:
+    # ESTHER's indoor-court multipliers (vertical 0.71, along 0.49-0.54 at a steep 58 deg landing).
+    restitution: float = 0.71
+    restitution_std: float = 0.04
+    friction: float = 0.18
+    friction_std: float = 0.06
+    grip_share: float = 0.55  # alpha (1 + e_t) / (1 + alpha): rolling exit 0.35, springy grip 0.5-0.65
+    grip_share_std: float = 0.12
+    inertia_factor: float = 0.55  # I = alpha m r^2, a thick rubber shell (Cross)
+    spin_after_bounce_std: float = 20.0  # rad/s: what the impulse model misses
 
     @property
     def ground_z(self) -> float:
         return self.radius
 
     def bounce_param_cov(self) -> F64:
-        return np.diag([self.restitution_std**2, self.friction_a_std**2, self.friction_b_std**2])
+        return np.diag([self.restitution_std**2, self.friction_std**2, self.grip_share_std**2])
 
 
 def _f(x: list[float], m: BallModel) -> list[float]:
@@ -132,35 +134,53 @@ def rk4(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64
     return x1, I9 + hA + (hA @ (0.5 * I9 + hA / 6.0)) @ hA
 
 
-def bounce_map(x: F64, m: BallModel, params: F64 | None = None) -> tuple[F64, F64, F64]:
-    """The state just after a bounce, its Jacobian G = dg/dx and Gp = dg/d(e, a, b)."""
-    e, a, b = (m.restitution, m.friction_a, m.friction_b) if params is None else params
-    r = m.radius
-    vx, vy, vz = x[3], x[4], x[5]
-    wx, wy, _ = x[6], x[7], x[8]
-    # (w x n) with n = +z: (wy, -wx, 0); rolling without slip: v_t = r (w x n)_t.
-    ux, uy = r * wy, -r * wx
-    y = x.copy()
-    y[2] = m.ground_z
-    y[3] = a * vx + b * ux
-    y[4] = a * vy + b * uy
-    y[5] = -e * vz
-    y[6] = -y[4] / r
-    y[7] = y[3] / r
+def _bounce_out(x: list[float], p: tuple[float, float, float], m: BallModel) -> list[float]:
+    e, mu, k = p
+    r, alpha = m.radius, m.inertia_factor
+    _, _, _, vx, vy, vz, wx, wy, wz = x
+    vn = -vz if vz < 0.0 else 0.0
+    cx, cy = vx - r * wy, vy + r * wx
+    c = math.hypot(cx, cy)
+    slide = mu * (1.0 + e) * vn
+    if c * k <= slide:  # grips: loses a share of the slip
+        dvx, dvy = -k * cx, -k * cy
+    elif c > 1e-12:  # slides throughout
+        dvx, dvy = -slide * cx / c, -slide * cy / c
+    else:
+        dvx = dvy = 0.0
+    # The friction impulse at the contact point (0, 0, -r) spins the ball.
+    ar = alpha * r
+    return [x[0], x[1], m.ground_z, vx + dvx, vy + dvy, e * vn, wx + dvy / ar, wy - dvx / ar, wz]
+
+
+def bounce_map(x: F64, m: BallModel, params: F64 | None = None,
+               with_jacobian: bool = True) -> tuple[F64, F64, F64]:
+    """The state just after a bounce, G = dg/dx and Gp = dg/d(e, mu, grip_share).
+
+    The Jacobians are central differences of the impulse model (two dozen evaluations of a few
+    floating-point lines, once per bounce): accurate to ~1e-8 away from the slide/grip switch.
+    """
+    p0 = (m.restitution, m.friction, m.grip_share) if params is None else (
+        float(params[0]), float(params[1]), float(params[2]))
+    xl = x.tolist()
+    y = np.array(_bounce_out(xl, p0, m))
     G = np.eye(N_STATE)
-    G[3, 3] = a
-    G[3, 7] = b * r
-    G[4, 4] = a
-    G[4, 6] = -b * r
-    G[5, 5] = -e
-    G[6, :] = -G[4, :] / r
-    G[7, :] = G[3, :] / r
     Gp = np.zeros((N_STATE, 3))
-    Gp[5, 0] = -vz
-    Gp[3, 1], Gp[3, 2] = vx, ux
-    Gp[4, 1], Gp[4, 2] = vy, uy
-    Gp[6, :] = -Gp[4, :] / r
-    Gp[7, :] = Gp[3, :] / r
+    if not with_jacobian:
+        return y, G, Gp
+    for i in range(N_STATE):
+        h = 1e-6 * max(1.0, abs(xl[i]))
+        xp, xm = list(xl), list(xl)
+        xp[i] += h
+        xm[i] -= h
+        G[:, i] = (np.array(_bounce_out(xp, p0, m)) - np.array(_bounce_out(xm, p0, m))) / (2 * h)
+    for j in range(3):
+        pp, pm = list(p0), list(p0)
+        pp[j] += 1e-6
+        pm[j] -= 1e-6
+        hi = _bounce_out(xl, (pp[0], pp[1], pp[2]), m)
+        lo = _bounce_out(xl, (pm[0], pm[1], pm[2]), m)
+        Gp[:, j] = (np.array(hi) - np.array(lo)) / 2e-6
     return y, G, Gp
 
 
@@ -216,7 +236,7 @@ def step(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> StepResu
         dt = -(xa[2] - m.ground_z) / xa[5]
         xa = xa + deriv(xa, m) * dt
         tau += dt
-    xb, G, Gp = bounce_map(xa, m)
+    xb, G, Gp = bounce_map(xa, m, with_jacobian=with_jacobian)
     xc, Jb = rk4(xb, max(h - tau, 0.0), m, with_jacobian)
     if not with_jacobian:
         return StepResult(xc, None, True, tau, None)
@@ -225,7 +245,7 @@ def step(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> StepResu
     Jp = Jb @ Gp
     noise = Jp @ m.bounce_param_cov() @ Jp.T
     sw = np.zeros((N_STATE, N_STATE))
-    sw[6, 6] = sw[7, 7] = m.spin_after_bounce_std**2
+    sw[6, 6] = sw[7, 7] = sw[8, 8] = m.spin_after_bounce_std**2
     noise += Jb @ sw @ Jb.T
     return StepResult(xc, Jb @ S @ Ja, True, tau, noise)
 

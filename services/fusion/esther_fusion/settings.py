@@ -23,10 +23,11 @@ class ModelSettings(BaseModel):
     radius_m: float = Field(default=_D.radius, gt=0.02, lt=0.05)
     restitution: float = Field(default=_D.restitution, gt=0.0, le=1.0)
     restitution_std: float = Field(default=_D.restitution_std, ge=0.0, le=0.5)
-    friction_a: float = Field(default=_D.friction_a, ge=0.0, le=1.0)
-    friction_a_std: float = Field(default=_D.friction_a_std, ge=0.0, le=0.5)
-    friction_b: float = Field(default=_D.friction_b, ge=0.0, le=1.0)
-    friction_b_std: float = Field(default=_D.friction_b_std, ge=0.0, le=0.5)
+    friction: float = Field(default=_D.friction, ge=0.0, le=2.0)
+    friction_std: float = Field(default=_D.friction_std, ge=0.0, le=1.0)
+    grip_share: float = Field(default=_D.grip_share, ge=0.0, le=1.0)
+    grip_share_std: float = Field(default=_D.grip_share_std, ge=0.0, le=0.5)
+    inertia_factor: float = Field(default=_D.inertia_factor, gt=0.0, le=1.0)
     spin_after_bounce_std_radps: float = Field(default=_D.spin_after_bounce_std, ge=0.0, le=500.0)
     # White acceleration noise: covers the drag and lift laws' error (~5% of 1.3 m/s^2 over 1 s).
     accel_psd_m2_s3: float = Field(default=_N.accel_psd, gt=0.0, le=100.0)
@@ -37,8 +38,8 @@ class ModelSettings(BaseModel):
         return BallModel(
             k_drag=self.k_drag_per_m, k_lift=self.k_lift, radius=self.radius_m,
             restitution=self.restitution, restitution_std=self.restitution_std,
-            friction_a=self.friction_a, friction_a_std=self.friction_a_std,
-            friction_b=self.friction_b, friction_b_std=self.friction_b_std,
+            friction=self.friction, friction_std=self.friction_std, grip_share=self.grip_share,
+            grip_share_std=self.grip_share_std, inertia_factor=self.inertia_factor,
             spin_after_bounce_std=self.spin_after_bounce_std_radps,
         )
 
