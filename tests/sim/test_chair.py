@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,3 +167,22 @@ def test_never_exceeds_its_limits(seed: int, plan: list[tuple[float, float, floa
                 if a * b >= 0 and abs(b) > abs(a):
                     assert abs(b) - abs(a) <= up * h + EPS  # speeding up: at most 1.42 m/s^2
             assert all(math.isfinite(q) for q in (s.x, s.y, s.yaw, s.v, s.omega))
+
+
+def test_bench_chair_runs_and_writes_its_figures(tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    import esther_stack.commands.bench_chair  # noqa: F401  (registers the command)
+    from esther_stack.cli import app
+
+    out = tmp_path / "chair.json"
+    res = CliRunner().invoke(app, ["bench", "chair", "--seconds", "0.5", "--scans", "2", "--contacts", "3",
+                                   "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    figures = json.loads(out.read_text())
+    assert figures["chair_sensor_messages_per_sim_s"] == pytest.approx(650.0)
+    assert figures["contact_hits"] == 3.0
+    assert figures["lidar_points_per_scan"] > 1000
+    assert "lidar_ms_per_scan" in res.output

@@ -141,6 +141,7 @@ class ChairPlant:
         self._command_t: float | None = None
         self._normals: list[float] = []  # drawn from the Generator in blocks (cheap, still deterministic)
         self._friction_z = [self._normal(), self._normal()]  # latent of the friction process, per side
+        self._friction_dt = 0.0  # time since the friction process last moved
         self._cap = p.wheel_speed_cap_mps
         self._to_surface = _TWO_PI * p.wheel_radius_m / p.gear_ratio
         self._traction = p.traction_limits_mps2()
@@ -212,9 +213,13 @@ class ChairPlant:
         else:
             n = max(1, math.ceil(dt / self.params.max_substep_s - 1e-9))
             h = dt / n
+            factors = self.friction_factors() if self.params.friction_variation > 0.0 else (1.0, 1.0)
             for _ in range(n):
-                self._substep(h)
-        self._advance_friction(dt)
+                self._substep(h, factors)
+        self._friction_dt += dt
+        if self._friction_dt >= 0.01:  # the traction varies over ~0.5 s: 10 ms updates are plenty
+            self._advance_friction(self._friction_dt)
+            self._friction_dt = 0.0
         return self.state
 
     def _cruise(self, dt: float) -> None:
@@ -232,11 +237,10 @@ class ChairPlant:
         s.accel_body = (0.0, v * omega)
         s.t += dt
 
-    def _substep(self, h: float) -> None:
+    def _substep(self, h: float, factors: tuple[float, float]) -> None:
         p, s = self.params, self.state
         stale = self._stale_by(s.t)
         decay = math.exp(-h / p.motor_time_constant_s)
-        factors = self.friction_factors() if p.friction_variation > 0.0 else (1.0, 1.0)
         up0, down0 = self._traction
         kin = self._kinetic
         a_motor, a_spin = p.motor_accel_limit_mps2, p.spin_accel_limit_mps2
@@ -248,7 +252,9 @@ class ChairPlant:
             if abs(w_first_order - sp) < 1e-9:
                 w_first_order = sp  # settled: lets the chair come exactly to rest or to cruise
             a_up, a_down = up0 * factors[i], down0 * factors[i]
-            if not s.slipping[i]:
+            if not s.slipping[i] and abs(w_first_order - w) <= min(a_up, a_down, a_motor) * h:
+                w_new = u_new = w_first_order  # gripping, and well inside every limit (the usual case)
+            elif not s.slipping[i]:
                 w_motor = move_toward(w, w_first_order, h, a_motor, a_motor)
                 u_grip = move_toward(u, w_motor, h, a_up, a_down)
                 if abs(u_grip - w_motor) <= 1e-12:

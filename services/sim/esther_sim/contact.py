@@ -30,7 +30,6 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq
 
 from esther_shared.court import BALL_MASS_KG, BALL_RADIUS_M, GRAVITY_MPS2
-from esther_shared.geometry import rodrigues
 from esther_shared.robot import RACKET_HEAD_LENGTH_M, RACKET_HEAD_WIDTH_M
 
 F64 = NDArray[np.float64]
@@ -38,6 +37,11 @@ F64 = NDArray[np.float64]
 
 def _vec(a: ArrayLike) -> F64:
     return np.asarray(a, dtype=float).reshape(3)
+
+
+def _cross(a: F64, b: F64) -> F64:
+    """Cross product of two 3-vectors (numpy's general one costs ~20 us a call)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _rotvec(R: F64) -> F64:
@@ -85,14 +89,14 @@ class RacketFace:
 
     @property
     def side_axis(self) -> F64:
-        return np.cross(self.normal, self.long_axis)
+        return _cross(self.normal, self.long_axis)
 
     def frame(self) -> F64:
         """Columns: long axis, side axis, normal."""
         return np.column_stack((self.long_axis, self.side_axis, self.normal))
 
     def point_velocity(self, p: ArrayLike) -> F64:
-        return self.velocity + np.cross(self.angular_velocity, _vec(p) - self.centre)
+        return self.velocity + _cross(self.angular_velocity, _vec(p) - self.centre)
 
     def face_coords(self, p: ArrayLike) -> tuple[float, float, float]:
         """(along the long axis, along the side axis, along the normal) of p from the centre, m."""
@@ -104,25 +108,53 @@ FaceAt = Callable[[float], RacketFace]
 BallAt = Callable[[float], tuple[F64, F64]]
 
 
-def interpolate_faces(face0: RacketFace, face1: RacketFace, t0: float, t1: float) -> FaceAt:
-    """The face's motion between two poses at t0 and t1: Hermite centre, constant-rate rotation."""
-    T = t1 - t0
-    if not T > 0.0:
-        raise ValueError("interpolation needs t1 > t0")
-    R0, R1 = face0.frame(), face1.frame()
-    rv = _rotvec(R1 @ R0.T)
-    c0, c1, v0, v1 = face0.centre, face1.centre, face0.velocity * T, face1.velocity * T
+class InterpolatedFace:
+    """The face's motion between two poses at t0 and t1: Hermite centre, constant-rate rotation.
+    Call it for the face at t; ``plane(t)`` gives only (centre, normal), the cheap part."""
 
-    def face_at(t: float) -> RacketFace:
-        s = (t - t0) / T
+    def __init__(self, face0: RacketFace, face1: RacketFace, t0: float, t1: float) -> None:
+        T = t1 - t0
+        if not T > 0.0:
+            raise ValueError("interpolation needs t1 > t0")
+        self.face0, self.face1, self.t0, self.T = face0, face1, t0, T
+        self._R0 = face0.frame()
+        rv = _rotvec(face1.frame() @ self._R0.T)
+        self._angle = float(np.linalg.norm(rv))
+        self._axis = rv / self._angle if self._angle > 1e-12 else np.array([0.0, 0.0, 1.0])
+        self._c0, self._c1 = face0.centre, face1.centre
+        self._v0, self._v1 = face0.velocity * T, face1.velocity * T
+
+    def _rotate(self, v: F64, s: float) -> F64:
+        """v rotated by the fraction s of the step's rotation (Rodrigues on one vector)."""
+        th = self._angle * s
+        if th == 0.0:
+            return v
+        k = self._axis
+        c, sn = math.cos(th), math.sin(th)
+        return v * c + _cross(k, v) * sn + k * (float(k @ v) * (1.0 - c))
+
+    def _centre(self, s: float) -> F64:
         s2, s3 = s * s, s * s * s
-        c = (2 * s3 - 3 * s2 + 1) * c0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * c1 + (s3 - s2) * v1
-        dc = ((6 * s2 - 6 * s) * c0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * c1 + (3 * s2 - 2 * s) * v1) / T
-        R = rodrigues(rv * s) @ R0
-        omega = (1 - s) * face0.angular_velocity + s * face1.angular_velocity
-        return RacketFace(c, R[:, 2], R[:, 0], dc, omega, face0.half_length_m, face0.half_width_m)
+        return ((2 * s3 - 3 * s2 + 1) * self._c0 + (s3 - 2 * s2 + s) * self._v0 + (-2 * s3 + 3 * s2) * self._c1
+                + (s3 - s2) * self._v1)
 
-    return face_at
+    def plane(self, t: float) -> tuple[F64, F64]:
+        s = (t - self.t0) / self.T
+        return self._centre(s), self._rotate(self.face0.normal, s)
+
+    def __call__(self, t: float) -> RacketFace:
+        s = (t - self.t0) / self.T
+        s2 = s * s
+        dc = ((6 * s2 - 6 * s) * self._c0 + (3 * s2 - 4 * s + 1) * self._v0 + (-6 * s2 + 6 * s) * self._c1
+              + (3 * s2 - 2 * s) * self._v1) / self.T
+        omega = (1 - s) * self.face0.angular_velocity + s * self.face1.angular_velocity
+        return RacketFace(self._centre(s), self._rotate(self.face0.normal, s), self._rotate(self.face0.long_axis, s),
+                          dc, omega, self.face0.half_length_m, self.face0.half_width_m)
+
+
+def interpolate_faces(face0: RacketFace, face1: RacketFace, t0: float, t1: float) -> InterpolatedFace:
+    """The face's motion between two poses at t0 and t1 (see :class:`InterpolatedFace`)."""
+    return InterpolatedFace(face0, face1, t0, t1)
 
 
 def ballistic(position: ArrayLike, velocity: ArrayLike, t0: float,
@@ -196,13 +228,13 @@ def impulse(velocity: ArrayLike, spin: ArrayLike, normal: ArrayLike, racket_poin
         return v.copy(), w.copy()
     jn = -m * (1.0 + acor) * rel_n
     r = -R * n  # from the ball's centre to the contact point
-    slip = rel - rel_n * n + np.cross(w, r)
+    slip = rel - rel_n * n + _cross(w, r)
     jt = -(1.0 + p.tangential_restitution) * m * k / (1.0 + k) * slip
     jt_norm = float(np.linalg.norm(jt))
     if jt_norm > p.string_friction * jn:
         jt *= p.string_friction * jn / jt_norm
     v_out = v + (jn * n + jt) / m
-    w_out = w + np.cross(r, jt) / (k * m * R * R)
+    w_out = w + _cross(r, jt) / (k * m * R * R)
     return v_out, w_out
 
 
@@ -213,9 +245,15 @@ def find_contact_time(ball_at: BallAt, face_at: FaceAt, t0: float, t1: float,
     p = params or ContactParams()
     R = p.ball_radius_m
 
+    plane = getattr(face_at, "plane", None)
+
     def signed(t: float) -> float:
-        f = face_at(t)
-        return float((ball_at(t)[0] - f.centre) @ f.normal)
+        if plane is not None:
+            c, n = plane(t)
+        else:
+            f = face_at(t)
+            c, n = f.centre, f.normal
+        return float((ball_at(t)[0] - c) @ n)
 
     d0 = signed(t0)
     if d0 == 0.0:
@@ -250,15 +288,23 @@ def collide(ball_position: ArrayLike, ball_velocity: ArrayLike, ball_spin: Array
     ``ball_at`` gives its path); ``face`` is ``face_at(t)`` or the faces at (t0, t1).
     """
     p = params or ContactParams()
-    face_at = interpolate_faces(face[0], face[1], t0, t1) if isinstance(face, tuple) else face
-    path = ball_at or ballistic(ball_position, ball_velocity, t0)
-    # Broad phase: too far for any part of the head to reach the ball in this step.
-    f0 = face_at(t0)
-    p0, v0 = path(t0)
+    # Broad phase (plain floats: it runs every step): too far for any part of the head to reach.
+    f0 = face[0] if isinstance(face, tuple) else face(t0)
+    if ball_at is not None:
+        bp, bv = ball_at(t0)
+    else:
+        bp, bv = ball_position, ball_velocity  # type: ignore[assignment]
+    px, py, pz = (float(c) for c in bp)
+    vx, vy, vz = (float(c) for c in bv)
+    c, fv, fw = f0.centre, f0.velocity, f0.angular_velocity
     reach = max(f0.half_length_m, f0.half_width_m)
-    speed = float(np.linalg.norm(v0 - f0.velocity)) + float(np.linalg.norm(f0.angular_velocity)) * reach
-    if float(np.linalg.norm(p0 - f0.centre)) > reach + p.ball_radius_m + 2.0 * speed * (t1 - t0) + 0.05:
+    speed = (math.sqrt((vx - fv[0]) ** 2 + (vy - fv[1]) ** 2 + (vz - fv[2]) ** 2)
+             + math.sqrt(fw[0] ** 2 + fw[1] ** 2 + fw[2] ** 2) * reach)
+    gap = math.sqrt((px - c[0]) ** 2 + (py - c[1]) ** 2 + (pz - c[2]) ** 2)
+    if not gap <= reach + p.ball_radius_m + 2.0 * speed * (t1 - t0) + 0.05:
         return None
+    path = ball_at or ballistic(ball_position, ball_velocity, t0)
+    face_at = interpolate_faces(face[0], face[1], t0, t1) if isinstance(face, tuple) else face
     found = find_contact_time(path, face_at, t0, t1, p)
     if found is None:
         return None

@@ -369,21 +369,22 @@ class ChairWithSensors:
         self._periods = {"encoder": 1.0 / self.encoder_params.rate_hz, "imu": 1.0 / self.imu.params.rate_hz}
         if self.lidar is not None:
             self._periods["lidar"] = self.lidar.period_s
+        self._due = {name: self._t0 + period for name, period in self._periods.items()}
         s = plant.state
         self._lidar_start = (s.x, s.y, s.yaw)
         self.last_points: NDArray[np.float32] | None = None
 
-    def _next(self) -> tuple[float, str]:
-        return min((self._t0 + self._k[name] * period, name) for name, period in self._periods.items())
-
     def advance(self, t: float) -> list[Message]:
         out: list[Message] = []
+        due = self._due
         while True:
-            ts, name = self._next()
+            ts = min(due.values())
             if ts > t + 1e-12:
                 break
+            name = min(due, key=due.__getitem__)
             self.plant.advance(ts)
             self._k[name] += 1
+            due[name] = self._t0 + self._k[name] * self._periods[name]
             s = self.plant.state
             if name == "encoder":
                 out.append(encoder_sample(ts, self.plant.motor_turns(), self.encoder_params))
