@@ -74,38 +74,46 @@ class ArmPlant:
         self.ref_qd = np.asarray(qd, dtype=float).reshape(N).copy()
         self.ref_qdd = np.asarray(qdd, dtype=float).reshape(N).copy()
 
+    def __post_init__(self) -> None:
+        p = self.params
+        self._a_cap = np.asarray(p.a_cap, dtype=float)
+        self._v_cap = np.asarray(p.v_cap, dtype=float)
+        self._lo = np.asarray(p.q_stop_min, dtype=float)
+        self._hi = np.asarray(p.q_stop_max, dtype=float)
+        self._w = 2.0 * np.pi * p.bandwidth_hz
+        self._zero = np.zeros(N)
+
     def reference(self, t: float) -> tuple[F64, F64, F64]:
         if self.ref_stamp is None:
-            return self.ref_q, np.zeros(N), np.zeros(N)
+            return self.ref_q, self._zero, self._zero
         tau = min(max(t - self.ref_stamp, 0.0), self.params.max_extrapolation_s)
-        qd = self.ref_qd + self.ref_qdd * tau
-        return self.ref_q + self.ref_qd * tau + 0.5 * self.ref_qdd * tau * tau, qd, self.ref_qdd
+        return (self.ref_q + (self.ref_qd + (0.5 * tau) * self.ref_qdd) * tau, self.ref_qd + self.ref_qdd * tau,
+                self.ref_qdd)
 
     def step(self, dt: float) -> None:
         """Advance by ``dt`` seconds (semi-implicit Euler; use dt <= 1 ms)."""
         if dt <= 0.0:
             return
         p = self.params
-        w = 2.0 * np.pi * p.bandwidth_hz
+        w, a_cap = self._w, self._a_cap
         q_r, qd_r, qdd_r = self.reference(self.t)
-        a_cap = np.asarray(p.a_cap)
         # Cascaded position -> velocity loop, the same PD in its linear range. The position loop's
         # correction is capped at the speed from which half the acceleration cap still stops on the
         # target, so a large error (a fault, a step) converges without a saturated limit cycle.
         e = q_r - self.q
-        v_corr = np.sign(e) * np.minimum(w / (2.0 * p.damping) * np.abs(e), np.sqrt(a_cap * np.abs(e)))
-        a_cmd = qdd_r + 2.0 * p.damping * w * (qd_r + v_corr - self.qd)
-        a_cmd = np.clip(a_cmd, -a_cap, a_cap)
+        ae = np.abs(e)
+        v_corr = np.copysign(np.minimum((w / (2.0 * p.damping)) * ae, np.sqrt(a_cap * ae)), e)
+        a_cmd = qdd_r + (2.0 * p.damping * w) * (qd_r + v_corr - self.qd)
+        a_cmd = np.minimum(np.maximum(a_cmd, -a_cap), a_cap)
         alpha = dt / (p.torque_lag_s + dt) if p.torque_lag_s > 0 else 1.0
         self.acc = self.acc + alpha * (a_cmd - self.acc)
-        v_cap = np.asarray(p.v_cap)
-        self.qd = np.clip(self.qd + self.acc * dt, -v_cap, v_cap)
+        v_cap = self._v_cap
+        self.qd = np.minimum(np.maximum(self.qd + self.acc * dt, -v_cap), v_cap)
         self.q = self.q + self.qd * dt
-        lo, hi = np.asarray(p.q_stop_min), np.asarray(p.q_stop_max)
-        below, above = self.q < lo, self.q > hi
+        below, above = self.q < self._lo, self.q > self._hi
         self.at_stop = below | above
         if self.at_stop.any():
-            self.q = np.clip(self.q, lo, hi)
+            self.q = np.minimum(np.maximum(self.q, self._lo), self._hi)
             self.qd = np.where(self.at_stop, 0.0, self.qd)
             self.acc = np.where(self.at_stop, 0.0, self.acc)
         self.t += dt
