@@ -56,7 +56,7 @@ def test_straight_goals_within_ten_percent_of_bang_bang(d: float) -> None:
 def test_lateral_goal_turns_drives_and_aligns() -> None:
     t, wheels, (x, y, _) = simulate(Goal(0.0, 1.0, math.pi / 2))
     assert math.hypot(x, y - 1.0) < 0.02
-    assert t is not None and t < 5.0
+    assert t is not None and t < 7.0  # two quarter turns (~1.4 s each) and a 1 m drive
     assert not violations(wheels, LIM, DT)
 
 

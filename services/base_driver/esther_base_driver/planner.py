@@ -167,6 +167,7 @@ class Tolerances:
     drive_heading_rad: float = 0.1
     drive_yaw_rate_rps: float = 0.3  # ... and the turn has all but stopped
     steer_reserve: float = 0.2  # share of the wheels' acceleration kept for steering on a line
+    steer_reserve_above_rad: float = 0.05
     steer_gain: float = 3.0  # rad/s of yaw rate per rad of heading error while driving
     steer_rate_rps: float = 0.6
     # Goals closer than this are reached by driving along the present heading (no turn first).
@@ -240,11 +241,10 @@ class Planner:
                     st.phase = "drive"
                     # Steer onto the line to the goal: the heading error's rotation plus a lateral term.
                     steer = heading_err
-                    # While steering, a share of the wheels' acceleration is left to the steering;
-                    # on a straight line (the common case) the forward law gets all of it.
-                    share = 1.0 - tol.steer_reserve if abs(steer) > 0.005 else 1.0
-                    v_next = online_speed(signed, st.v, lim.accel_mps2 * share, lim.decel_mps2 * share,
-                                          lim.speed_mps, dt)
+                    # While steering hard, speeding up leaves a share of the wheels' acceleration to
+                    # the steering; braking always gets all of it (the stop the plan counts on).
+                    share = 1.0 - tol.steer_reserve if abs(steer) > tol.steer_reserve_above_rad else 1.0
+                    v_next = online_speed(signed, st.v, lim.accel_mps2 * share, lim.decel_mps2, lim.speed_mps, dt)
                     # Proportional steering (a turn law would be bang-bang on a tiny angle).
                     w_want = max(-tol.steer_rate_rps, min(tol.steer_rate_rps, tol.steer_gain * steer))
                     w_next = ramp(st.omega, w_want, lim.yaw_accel_rps2 * dt, lim.yaw_decel_rps2 * dt)

@@ -98,6 +98,7 @@ class SimOdrive:
         self.setpoint = [0.0, 0.0]
         self.state = [1, 1]  # AXIS_STATE_IDLE until the firmware asks for closed loop
         self.counts = [0, 0]
+        self._samples: deque[tuple[float, int, int]] = deque(maxlen=2)
         self._line = bytearray()
         self._replies: deque[bytes] = deque()
         self.lines = 0
@@ -128,9 +129,24 @@ class SimOdrive:
                 self.state[axis] = int(words[2])
             elif len(words) == 2 and words[0] == "r" and words[1].endswith(".encoder.shadow_count"):
                 axis = int(words[1][4])
-                self._replies.append(b"%d\r\n" % self.counts[axis])
+                self._replies.append(b"%d\r\n" % self.count_now(axis))
         except (ValueError, IndexError):
             return  # a real ODrive ignores what it cannot parse
+
+    def encoder_sample(self, msg: s.EncoderSample) -> None:
+        self._samples.append((msg.stamp, msg.left_counts, msg.right_counts))
+        self.counts = [msg.left_counts, msg.right_counts]
+
+    def count_now(self, axis: int) -> int:
+        """The count at the moment of the read, as a real ODrive's: the world samples the encoders at
+        250 Hz, so the count is carried forward from the last two samples (at most one period)."""
+        if len(self._samples) < 2:
+            return self.counts[axis]
+        (t0, *c0), (t1, *c1) = self._samples
+        if t1 <= t0:
+            return self.counts[axis]
+        dt = min(max(0.0, self._clock.now() - t1), t1 - t0)
+        return round(c1[axis] + (c1[axis] - c0[axis]) * dt / (t1 - t0))
 
     def _emit(self) -> None:
         # An axis in AXIS_STATE_IDLE is de-energized: the simulated chair gets no drive from it.
@@ -179,7 +195,7 @@ class SimMcuLink(McuLink):
 
     def _on_encoders(self, msg: s.EncoderSample, key: str) -> None:
         if self.odrive is not None:
-            self.odrive.counts = [msg.left_counts, msg.right_counts]
+            self.odrive.encoder_sample(msg)
 
     def _step(self) -> None:
         if self.firmware is not None:

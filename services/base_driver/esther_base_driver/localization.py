@@ -1,0 +1,221 @@
+"""The chair's localization: an EKF over wheel odometry, the IMU and LiDAR odometry, with slip detection.
+
+State: x, y, yaw (world), v (forward speed), omega (yaw rate), gyro bias, accelerometer bias, and a
+clone of (x, y, yaw) at the last LiDAR scan (stochastic cloning, so that a scan-to-scan displacement
+from LiDAR odometry is fused as what it is: a relative measurement).
+
+- The IMU's forward acceleration drives v between measurements (a control input), its gyro
+  measures omega + bias: 400 Hz of both.
+- Wheel odometry (encoder counts at 250 Hz) measures v and omega. When the wheels slip (hard
+  starts and stops) the wheel speed disagrees with the IMU-propagated speed beyond what the noise
+  allows: the update is refused and ``slip`` is raised for a while; v then rides on the IMU until
+  the tyres grip again.
+- LiDAR odometry (20 Hz) measures the displacement since the previous scan.
+
+Pure: every method takes the measurement's time; nothing reads a clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+N = 10
+IX, IY, IYAW, IV, IW, IBG, IBA, CX, CY, CYAW = range(N)
+
+
+def wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class EkfParams:
+    # IMU: a MEMS gyro's white noise (~0.005 rad/s per sample at 400 Hz) and accelerometer (~0.05 m/s^2).
+    gyro_noise_rps: float = 0.005
+    accel_noise_mps2: float = 0.05
+    gyro_bias_walk: float = 1e-4  # rad/s per sqrt(s)
+    accel_bias_walk: float = 1e-3  # m/s^2 per sqrt(s)
+    # Without an IMU sample for this long the speed is a random walk of this strength.
+    imu_timeout_s: float = 0.05
+    speed_walk_mps2: float = 2.0
+    yaw_rate_walk_rps2: float = 4.0
+    # Wheel speeds from 8192-CPR counts over 4 ms are good to ~3 mm/s; the rest is tyre deformation.
+    wheel_speed_noise_mps: float = 0.01
+    # Slip: a wheel speed innovation beyond this many sigma and this absolute size.
+    slip_gate_sigma: float = 4.0
+    slip_min_mps: float = 0.03
+    slip_hold_s: float = 0.15  # keep refusing wheel speeds this long after the last disagreement
+    # A "slip" longer than any real one (tyres grip again within tenths of a second) means the filter
+    # drifted: the wheels are believed again.
+    slip_max_s: float = 0.6
+    # LiDAR odometry between two scans (kiss-icp on a court hall: millimetres).
+    lidar_pos_noise_m: float = 0.005
+    lidar_yaw_noise_rad: float = 0.003
+
+
+class BaseEkf:
+    def __init__(self, params: EkfParams | None = None, pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 t: float = 0.0) -> None:
+        self.p = params or EkfParams()
+        self.x = np.zeros(N)
+        self.x[IX], self.x[IY], self.x[IYAW] = pose
+        self.x[CX:] = self.x[IX:IYAW + 1]
+        self.P = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4, 1e-2, 1e-6, 1e-6, 1e-6])
+        self.t = t
+        self.accel_in = 0.0
+        self.t_imu = -math.inf
+        self.slip_until = -math.inf
+        self.slip_start = -math.inf
+        self.slip_events = 0
+        self.wheel_updates = 0
+        self.wheel_rejected = 0
+        self.has_clone = False
+
+    # --- prediction
+    def predict(self, t: float) -> None:
+        dt = t - self.t
+        if dt <= 0.0:
+            return
+        p, x = self.p, self.x
+        yaw, v = x[IYAW], x[IV]
+        imu = t - self.t_imu <= p.imu_timeout_s
+        a = (self.accel_in - x[IBA]) if imu else 0.0
+        c, s = math.cos(yaw), math.sin(yaw)
+        x[IX] += v * c * dt + 0.5 * a * c * dt * dt
+        x[IY] += v * s * dt + 0.5 * a * s * dt * dt
+        x[IYAW] = wrap(yaw + x[IW] * dt)
+        x[IV] = v + a * dt
+        F = np.eye(N)
+        F[IX, IYAW], F[IX, IV] = -v * s * dt, c * dt
+        F[IY, IYAW], F[IY, IV] = v * c * dt, s * dt
+        F[IYAW, IW] = dt
+        if imu:
+            F[IV, IBA] = -dt
+        Q = np.zeros(N)
+        q_v = (p.accel_noise_mps2 if imu else p.speed_walk_mps2) ** 2 * dt
+        Q[IV] = q_v
+        Q[IX] = Q[IY] = q_v * dt * dt / 3.0
+        Q[IW] = p.yaw_rate_walk_rps2 ** 2 * dt
+        Q[IBG] = p.gyro_bias_walk ** 2 * dt
+        Q[IBA] = p.accel_bias_walk ** 2 * dt
+        self.P = F @ self.P @ F.T + np.diag(Q)
+        self.t = t
+
+    def _update(self, z: np.ndarray, h: np.ndarray, H: np.ndarray, R: np.ndarray, angle_rows: tuple[int, ...] = ()
+                ) -> None:
+        y = z - h
+        for r in angle_rows:
+            y[r] = wrap(float(y[r]))
+        S = H @ self.P @ H.T + R
+        K = np.linalg.solve(S, H @ self.P).T
+        self.x = self.x + K @ y
+        self.x[IYAW] = wrap(float(self.x[IYAW]))
+        I_KH = np.eye(N) - K @ H
+        self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
+
+    # --- measurements
+    def imu(self, t: float, gyro_z: float, accel_x: float) -> None:
+        self.predict(t)
+        self.accel_in = accel_x
+        self.t_imu = t
+        H = np.zeros((1, N))
+        H[0, IW] = H[0, IBG] = 1.0
+        self._update(np.array([gyro_z]), np.array([self.x[IW] + self.x[IBG]]), H,
+                     np.array([[self.p.gyro_noise_rps ** 2]]))
+
+    def wheels(self, t: float, v_meas: float, omega_meas: float, track_m: float) -> bool:
+        """Fuse wheel odometry; False (and slip raised) if it disagrees with the IMU-propagated speed."""
+        self.predict(t)
+        p = self.p
+        H = np.zeros((2, N))
+        H[0, IV] = 1.0
+        H[1, IW] = 1.0
+        sw = p.wheel_speed_noise_mps
+        R = np.diag([sw ** 2 / 2.0, 2.0 * sw ** 2 / track_m ** 2])
+        y_v = v_meas - self.x[IV]
+        s_v = math.sqrt(self.P[IV, IV] + R[0, 0])
+        imu_live = t - self.t_imu <= p.imu_timeout_s
+        if imu_live and abs(y_v) > max(p.slip_gate_sigma * s_v, p.slip_min_mps):
+            if t > self.slip_until:
+                self.slip_events += 1
+                self.slip_start = t
+            self.slip_until = t + p.slip_hold_s
+        if t <= self.slip_until and t - self.slip_start <= p.slip_max_s:
+            self.wheel_rejected += 1
+            return False
+        self._update(np.array([v_meas, omega_meas]), np.array([self.x[IV], self.x[IW]]), H, R)
+        self.wheel_updates += 1
+        return True
+
+    def slipping(self, t: float) -> bool:
+        return t <= self.slip_until
+
+    def clone(self) -> None:
+        """Remember the pose now: the next LiDAR displacement is measured from here."""
+        self.x[CX:] = self.x[IX:IYAW + 1]
+        J = np.eye(N)
+        J[CX:, :] = 0.0
+        J[CX, IX] = J[CY, IY] = J[CYAW, IYAW] = 1.0
+        self.P = J @ self.P @ J.T
+        self.has_clone = True
+
+    def lidar_delta(self, t: float, dx: float, dy: float, dyaw: float) -> None:
+        """Fuse a displacement (in the clone's body frame) from the last clone to ``t``; then re-clone."""
+        self.predict(t)
+        if self.has_clone:
+            x = self.x
+            c, s = math.cos(x[CYAW]), math.sin(x[CYAW])
+            ex, ey = x[IX] - x[CX], x[IY] - x[CY]
+            h = np.array([c * ex + s * ey, -s * ex + c * ey, wrap(x[IYAW] - x[CYAW])])
+            H = np.zeros((3, N))
+            H[0, IX], H[0, IY], H[0, CX], H[0, CY] = c, s, -c, -s
+            H[0, CYAW] = -s * ex + c * ey
+            H[1, IX], H[1, IY], H[1, CX], H[1, CY] = -s, c, s, -c
+            H[1, CYAW] = -c * ex - s * ey
+            H[2, IYAW], H[2, CYAW] = 1.0, -1.0
+            p = self.p
+            R = np.diag([p.lidar_pos_noise_m ** 2, p.lidar_pos_noise_m ** 2, p.lidar_yaw_noise_rad ** 2])
+            self._update(np.array([dx, dy, dyaw]), h, H, R, angle_rows=(2,))
+        self.clone()
+
+    # --- output
+    def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(state, covariance of x, y, yaw) extrapolated to ``t`` without changing the filter."""
+        x = self.x.copy()
+        dt = max(0.0, t - self.t)
+        x[IX] += x[IV] * math.cos(x[IYAW]) * dt
+        x[IY] += x[IV] * math.sin(x[IYAW]) * dt
+        x[IYAW] = wrap(x[IYAW] + x[IW] * dt)
+        P3 = self.P[:3, :3].copy()
+        P3 = 0.5 * (P3 + P3.T)
+        return x, P3
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        return float(self.x[IX]), float(self.x[IY]), float(self.x[IYAW])
+
+
+class WheelOdometry:
+    """Encoder counts (motor side) to wheel surface speeds; tolerant of resets and int32 wrap."""
+
+    def __init__(self, cpr: int, gear_ratio: float, wheel_radius_m: float) -> None:
+        self.m_per_count = 2.0 * math.pi * wheel_radius_m / (cpr * gear_ratio)
+        self.last: tuple[float, int, int] | None = None
+
+    def update(self, t: float, left: int, right: int, max_gap_s: float = 0.1) -> tuple[float, float] | None:
+        last, self.last = self.last, (t, left, right)
+        if last is None:
+            return None
+        dt = t - last[0]
+        if dt <= 0.0 or dt > max_gap_s:
+            return None
+        dl = _wrap32(left - last[1])
+        dr = _wrap32(right - last[2])
+        return dl * self.m_per_count / dt, dr * self.m_per_count / dt
+
+
+def _wrap32(d: int) -> int:
+    d &= 0xFFFFFFFF
+    return d - 0x100000000 if d & 0x80000000 else d

@@ -1,0 +1,398 @@
+"""The base driver's node: goals in, wheel commands to the microcontroller out; modes, E-stop, state."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from esther_base_driver.link import LinkError, McuLink, SerialLinkSettings
+from esther_base_driver.localization import BaseEkf, EkfParams, WheelOdometry
+from esther_base_driver.planner import Goal, Limits, Planner
+from esther_base_driver.protocol import Fault, McuMode, McuStatus, WheelCommand, fault_names
+from esther_base_driver.safety import CourtMap, ObstacleFilter, clamp_to_fence, decode_scan, free_distance
+from esther_base_driver.sim_mcu import SimMcuSettings
+from esther_shared import schemas as s
+from esther_shared.config import read_mapping, validate
+from esther_shared.node import Node, ServiceSettings
+from esther_shared.robot import CHAIR
+
+LinkSettings = Annotated[SerialLinkSettings | SimMcuSettings, Field(discriminator="type")]
+
+
+class LidarSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    # The Puck on its mast behind the arm (base link frame: x forward, z up from the ground).
+    mount_xyz: tuple[float, float, float] = (-0.35, 0.0, 1.35)
+    mount_yaw: float = 0.0
+    # Obstacles are returns between ankle and head height: the court surface and the ceiling are not.
+    min_height_m: float = 0.1
+    max_height_m: float = 1.8
+    min_range_m: float = 0.7  # inside this: the chair, the arm and the racket themselves
+    max_range_m: float = 8.0  # beyond any distance the chair covers in one plan
+    cell_m: float = 0.1
+    # A flying ball returns a point or two: an obstacle needs at least this many in one cell.
+    min_points_per_cell: int = Field(default=3, ge=1)
+
+
+class BaseDriverSettings(ServiceSettings):
+    link: LinkSettings = Field(default_factory=SerialLinkSettings)
+    # Control at the firmware's loop rate (250 Hz): a fresh command for every ODrive update. Slower
+    # control feeds the ODrive's velocity loop a staircase whose steps peak its acceleration above
+    # the plan's (and above the tyres' grip).
+    control_rate_hz: float = Field(default=250.0, gt=0.0, le=1000.0)
+    # Time constant of the wheels' response to a velocity command (the ODrive's velocity loop on
+    # the loaded chair, ~3 Hz bandwidth): the planner leads the estimated pose by it.
+    actuator_lag_s: float = Field(default=0.09, ge=0.0, le=0.5)
+    state_rate_hz: float = Field(default=100.0, ge=100.0, le=1000.0)
+    # A goal older than this (no update from the strategizer) stops the chair.
+    goal_timeout_ms: float = Field(default=300.0, gt=0.0)
+    # No status frame from the microcontroller for this long: the link is down, the chair stops.
+    link_timeout_ms: float = Field(default=100.0, gt=0.0)
+    link_retry_s: float = Field(default=1.0, gt=0.0)
+    # The chair's measured limits (paper): 1.42 m/s^2 speeding up, 1.60 m/s^2 braking, 4.34 m/s the
+    # fastest it was driven. Plans use 88% of the accelerations: traction varies along the court (up
+    # to 5% below nominal) and the ODrive's velocity loop, fed a 250 Hz staircase, peaks ~8% above
+    # the plan's acceleration; a plan nearer the limit spins or locks the wheels in the simulated
+    # chair, which costs more time (sliding rubber grips ~15% less) and corrupts the wheel odometry.
+    accel_mps2: float = Field(default=0.88 * CHAIR.accel_mps2, gt=0.0)
+    decel_mps2: float = Field(default=0.88 * CHAIR.decel_mps2, gt=0.0)
+    speed_mps: float = Field(default=CHAIR.v_max_mps, gt=0.0)
+    yaw_rate_rps: float = Field(default=CHAIR.omega_max_rps, gt=0.0)
+    # The chair with the arm folded fits a circle of this radius about its centre.
+    footprint_radius_m: float = Field(default=0.6, gt=0.0)
+    court_map_file: Path | None = Field(default=None, description="YAML/JSON CourtMap; defaults if unset")
+    lidar: LidarSettings = Field(default_factory=LidarSettings)
+    # The IMU of the simulated court arrives on the bus (keys.sim_chair_imu).
+    use_sim_imu: bool = True
+    initial_x: float = 0.0
+    initial_y: float = 0.0
+    initial_yaw: float = 0.0
+    # Who may release an E-stop (EStop.source).
+    estop_release_sources: tuple[str, ...] = ("ops",)
+    mode_period_s: float = Field(default=1.0, gt=0.0)
+
+
+class BaseDriverNode(Node):
+    service: ClassVar[str] = "base_driver"
+    settings_model = BaseDriverSettings
+
+    # --- setup
+    def start(self) -> None:
+        st: BaseDriverSettings = self.settings
+        self.st = st
+        ctx = self.ctx
+        k = ctx.keys
+        self.limits = Limits(st.accel_mps2, st.decel_mps2, st.speed_mps, st.yaw_rate_rps, CHAIR.track_m,
+                             CHAIR.wheel_radius_m)
+        self.planner = Planner(self.limits)
+        self.cmap = (validate(CourtMap, read_mapping(st.court_map_file), str(st.court_map_file))
+                     if st.court_map_file else CourtMap())
+        ls = st.lidar
+        self.obstacles = ObstacleFilter(ls.mount_xyz, ls.mount_yaw, ls.min_height_m, ls.max_height_m,
+                                        ls.min_range_m, ls.max_range_m, ls.cell_m, ls.min_points_per_cell)
+        now = ctx.clock.now()
+        self.ekf = BaseEkf(EkfParams(), (st.initial_x, st.initial_y, st.initial_yaw), now)
+        self.odom = WheelOdometry(CHAIR.encoder_cpr, CHAIR.gear_ratio, CHAIR.wheel_radius_m)
+        self.goal: s.BaseGoal | None = None
+        self.goal_rx = -math.inf
+        self.estop_latched = False
+        self.estop_reason = ""
+        self.requested = s.RobotMode.IDLE
+        self.mode = s.RobotMode.IDLE
+        self.mode_source = "boot"
+        self.mode_reason = ""
+        self.status: McuStatus | None = None
+        self.status_rx = -math.inf
+        self.mcu_offset: float | None = None  # court time - MCU time, s
+        self.mcu_unwrap = (0, 0)  # (last raw t_us, wraps)
+        self.seq = 0
+        self.link_error = ""
+        self.link: McuLink | None = None
+        self.rejected_goals = 0
+        self.blocked = False
+
+        self.pub_cmd = ctx.bus.publisher(k.base_command)
+        self.pub_state = ctx.bus.publisher(k.base_state)
+        self.pub_mode = ctx.bus.publisher(k.mode)
+        ctx.bus.subscribe(k.base_goal, self.on_goal, latest_only=True)
+        ctx.bus.subscribe(k.estop, self.on_estop)
+        ctx.bus.serve(k.mode_request, self.on_mode_request)
+        if st.use_sim_imu:
+            ctx.bus.subscribe(k.sim_chair_imu, self.on_imu)
+        if st.lidar.enabled:
+            ctx.bus.subscribe(k.sim_lidar, self.on_scan, latest_only=True)
+        self._connect()
+        ctx.scheduler.call_every(1.0 / st.control_rate_hz, self.control_tick)
+        ctx.scheduler.call_every(1.0 / st.state_rate_hz, self.publish_state)
+        ctx.scheduler.call_every(st.mode_period_s, self.publish_mode)
+        self.publish_mode()
+
+    def _make_link(self) -> McuLink:
+        ls = self.st.link
+        if isinstance(ls, SimMcuSettings):
+            from esther_base_driver.sim_mcu import SimMcuLink
+
+            return SimMcuLink(ls, self.ctx.bus, self.ctx.scheduler, self.ctx.clock, self.ctx.keys)
+        from esther_base_driver.link import SerialLink
+
+        return SerialLink(ls)
+
+    def _connect(self) -> None:
+        link = self._make_link()
+        try:
+            link.connect()
+        except LinkError as exc:
+            self.link_error = str(exc)
+            self.ctx.log.error("microcontroller link: %s (retrying every %.1f s)", exc, self.st.link_retry_s)
+            self.ctx.scheduler.call_later(self.st.link_retry_s, self._connect)
+            return
+        self.link = link
+        self.link_error = ""
+
+    def _link_failed(self, exc: LinkError) -> None:
+        self.ctx.log.error("microcontroller link failed: %s", exc)
+        self.link_error = str(exc)
+        if self.link is not None:
+            self.link.close()
+        self.link = None
+        self.status = None
+        self.ctx.scheduler.call_later(self.st.link_retry_s, self._connect)
+
+    # --- inputs
+    def on_goal(self, msg: s.BaseGoal, key: str) -> None:
+        self.goal = msg
+        self.goal_rx = self.ctx.clock.now()
+
+    def on_imu(self, msg: s.ImuSample, key: str) -> None:
+        if msg.stamp + 0.05 < self.ekf.t:
+            return  # far older than the filter: a replayed or reordered sample
+        self.ekf.imu(max(msg.stamp, self.ekf.t), msg.gyro[2], msg.accel[0])
+
+    def on_scan(self, msg: s.LidarScan, key: str) -> None:
+        try:
+            pts = decode_scan(msg.points_b64, msg.count)
+        except ValueError as exc:
+            self.ctx.log.warning("lidar scan refused: %s", exc)
+            return
+        self.obstacles.update(pts, self.ekf.pose)
+
+    def on_estop(self, msg: s.EStop, key: str) -> None:
+        if msg.engaged:
+            self.engage_estop(msg.source, msg.reason)
+        elif msg.source in self.st.estop_release_sources:
+            self.release_estop(msg.source)
+        else:
+            self.ctx.log.warning("E-stop release from %r refused (allowed: %s)", msg.source,
+                                 ", ".join(self.st.estop_release_sources))
+
+    def engage_estop(self, source: str, reason: str) -> None:
+        was = self.estop_latched
+        self.estop_latched = True
+        self.estop_reason = reason or f"by {source}"
+        self.requested = s.RobotMode.IDLE
+        self._send(0.0, 0.0)  # at once, not at the next tick
+        if not was:
+            self.ctx.log.warning("E-stop engaged by %s: %s", source, reason)
+        self._update_mode("estop" if not was else self.mode_source, self.estop_reason)
+
+    def release_estop(self, source: str) -> None:
+        if not self.estop_latched:
+            return
+        self.estop_latched = False
+        self.requested = s.RobotMode.IDLE  # release goes to idle only
+        self.planner.stop_now()
+        self.ctx.log.warning("E-stop released by %s", source)
+        self._update_mode(source, "E-stop released")
+
+    def on_mode_request(self, req: s.ModeRequest) -> s.ModeReply:
+        now = self.ctx.clock.now()
+
+        def reply(ok: bool, reason: str = "") -> s.ModeReply:
+            return s.ModeReply(stamp=now, accepted=ok, mode=self.mode, reason=reason[:200])
+
+        want = req.mode
+        if want == s.RobotMode.ESTOP:
+            self.engage_estop(req.requester, "mode request")
+            return reply(True)
+        if self.estop_latched or self.mode == s.RobotMode.ESTOP:
+            return reply(False, "E-stop engaged: release it first (esther estop --release), into idle")
+        if want == s.RobotMode.IDLE:
+            self.requested = s.RobotMode.IDLE
+            self._update_mode(req.requester, "requested")
+            return reply(True)
+        st_ = self.status if self._link_alive(now) else None
+        if st_ is None:
+            return reply(False, f"no microcontroller link{': ' + self.link_error if self.link_error else ''}")
+        if want == s.RobotMode.MANUAL:
+            if st_.mode == McuMode.MANUAL:
+                self.requested = s.RobotMode.IDLE
+                return reply(True, "the RC transmitter drives")
+            return reply(False, f"manual driving is selected on the RC switch (now {st_.rc_mode.name.lower()})")
+        # autonomous
+        if st_.rc_mode != McuMode.AUTONOMOUS:
+            return reply(False, f"RC switch at {st_.rc_mode.name.lower()}, not autonomous")
+        if st_.faults & Fault.NEEDS_IDLE:
+            return reply(False, "the RC switch must pass through idle first")
+        self.requested = s.RobotMode.AUTONOMOUS
+        self.planner.stop_now()
+        self._update_mode(req.requester, "requested")
+        return reply(self.mode == s.RobotMode.AUTONOMOUS, "" if self.mode == s.RobotMode.AUTONOMOUS else "refused")
+
+    # --- the loop
+    def _link_alive(self, now: float) -> bool:
+        return self.link is not None and self.status is not None and (
+            now - self.status_rx) * 1e3 <= self.st.link_timeout_ms
+
+    def _mcu_time(self, st_: McuStatus, now: float) -> float:
+        """Court time of a status frame: MCU clock (unwrapped) plus the smallest offset seen."""
+        last, wraps = self.mcu_unwrap
+        if st_.t_us < last and last - st_.t_us > 0x80000000:
+            wraps += 1
+        self.mcu_unwrap = (st_.t_us, wraps)
+        t_mcu = (st_.t_us + wraps * 0x100000000) * 1e-6
+        off = now - t_mcu
+        if self.mcu_offset is None or off < self.mcu_offset or off - self.mcu_offset > 0.5:
+            self.mcu_offset = off  # transport only delays: the minimum is the truest; a jump is a reboot
+        return t_mcu + self.mcu_offset
+
+    def _poll(self, now: float) -> None:
+        if self.link is None:
+            return
+        try:
+            statuses = self.link.poll()
+        except LinkError as exc:
+            self._link_failed(exc)
+            return
+        for st_ in statuses:
+            t = min(self._mcu_time(st_, now), now)
+            self.status = st_
+            self.status_rx = now
+            speeds = self.odom.update(t, st_.left_counts, st_.right_counts)
+            if speeds is not None and t >= self.ekf.t - 0.02:
+                vl, vr = speeds
+                self.ekf.wheels(max(t, self.ekf.t), 0.5 * (vl + vr), (vr - vl) / CHAIR.track_m, CHAIR.track_m)
+
+    def _effective_mode(self, now: float) -> tuple[s.RobotMode, str, str]:
+        if self.estop_latched:
+            return s.RobotMode.ESTOP, "estop", self.estop_reason
+        if not self._link_alive(now) or self.status is None:
+            return s.RobotMode.IDLE, "link", self.link_error or "no status from the microcontroller"
+        st_ = self.status
+        if st_.mode == McuMode.ESTOP:
+            return s.RobotMode.ESTOP, "rc", ",".join(fault_names(st_.faults))
+        if st_.mode == McuMode.MANUAL:
+            return s.RobotMode.MANUAL, "rc", ""
+        if self.requested == s.RobotMode.AUTONOMOUS and st_.mode == McuMode.AUTONOMOUS:
+            return s.RobotMode.AUTONOMOUS, "operator", ""
+        return s.RobotMode.IDLE, "rc" if st_.mode == McuMode.IDLE else "operator", ""
+
+    def _update_mode(self, source: str | None = None, reason: str | None = None) -> None:
+        now = self.ctx.clock.now()
+        mode, src, why = self._effective_mode(now)
+        if self.mode == s.RobotMode.AUTONOMOUS and mode != s.RobotMode.AUTONOMOUS:
+            self.requested = s.RobotMode.IDLE  # leaving autonomy needs a new explicit request
+        if mode != self.mode:
+            self.mode = mode
+            self.mode_source = source or src
+            self.mode_reason = reason if reason is not None else why
+            self.publish_mode()
+
+    def _send(self, left_mps: float, right_mps: float) -> None:
+        now = self.ctx.clock.now()
+        r = CHAIR.wheel_radius_m
+        self.seq = (self.seq + 1) & 0xFFFF
+        enable = self.mode == s.RobotMode.AUTONOMOUS and not self.estop_latched
+        cmd = WheelCommand(self.seq, left_mps / r, right_mps / r, enable=enable, estop=self.estop_latched)
+        if self.link is not None:
+            try:
+                self.link.send(cmd)
+            except LinkError as exc:
+                self._link_failed(exc)
+        self.pub_cmd.put(s.BaseCommand(stamp=now, seq=self.seq, left=cmd.left_rad_s, right=cmd.right_rad_s))
+
+    def _goal_now(self, now: float) -> Goal | None:
+        g = self.goal
+        if g is None or (now - self.goal_rx) * 1e3 > self.st.goal_timeout_ms:
+            return None
+        margin = self.st.footprint_radius_m
+        gx, gy = clamp_to_fence(g.x, g.y, self.cmap.fence, margin)
+        return Goal(gx, gy, g.yaw)
+
+    def control_tick(self) -> None:
+        now = self.ctx.clock.now()
+        self._poll(now)
+        self.ekf.predict(now)
+        self._update_mode()
+        dt = 1.0 / self.st.control_rate_hz
+        if self.mode != s.RobotMode.AUTONOMOUS:
+            left, right = self.planner.stop_now()
+            self.blocked = False
+        else:
+            # Plan from where the chair will be once the ODrive's velocity loop has caught up with the
+            # last command (a Smith-predictor-like lead): planning from the lagging pose brakes late.
+            x, y, yaw = self.ekf.pose
+            lag = self.st.actuator_lag_s
+            v_c, w_c = self.planner.state.v, self.planner.state.omega
+            pose = (x + v_c * lag * math.cos(yaw), y + v_c * lag * math.sin(yaw), yaw + w_c * lag)
+            goal = self._goal_now(now)
+            limit = None
+            if goal is not None:
+                limit = free_distance(pose[:2], (goal.x, goal.y), self.st.footprint_radius_m, self.cmap,
+                                      self.obstacles.points)
+                self.blocked = limit < math.hypot(goal.x - pose[0], goal.y - pose[1]) - 1e-6
+            left, right = self.planner.step(pose, goal, dt, travel_limit_m=limit)
+        self._send(left, right)
+
+    # --- outputs
+    def publish_state(self) -> None:
+        now = self.ctx.clock.now()
+        x, P3 = self.ekf.state_at(now)
+        faults: list[str] = []
+        if self.status is not None:
+            faults += fault_names(self.status.faults)
+        if not self._link_alive(now):
+            faults.append("link_down")
+        if self.blocked:
+            faults.append("path_blocked")
+        vals = [float(v) for v in x[:5]]
+        if not all(math.isfinite(v) for v in vals) or not np.isfinite(P3).all():
+            self.ctx.log.error("localization diverged: resetting at the last finite pose")
+            self.ekf = BaseEkf(EkfParams(), (self.st.initial_x, self.st.initial_y, self.st.initial_yaw), now)
+            return
+        self.pub_state.put(s.BaseState(
+            stamp=now, x=vals[0], y=vals[1], yaw=vals[2], v=vals[3], omega=vals[4],
+            pose_covariance=tuple(tuple(float(v) for v in row) for row in P3),
+            mode=self.mode, slip=self.ekf.slipping(now), faults=tuple(faults[:16]),
+        ))
+
+    def publish_mode(self) -> None:
+        self.pub_mode.put(s.ModeState(stamp=self.ctx.clock.now(), mode=self.mode, source=self.mode_source[:64],
+                                      reason=self.mode_reason[:200]))
+
+    def health(self) -> s.Health:
+        h = super().health()
+        now = self.ctx.clock.now()
+        c = self.link.counters if self.link is not None else None
+        summary = f"mode {self.mode.value}"
+        if c is not None:
+            summary += f"; link ok {c.ok}, rejected {c.rejected()}, lost {c.lost}"
+        level = h.level
+        if not self._link_alive(now):
+            level = s.HealthLevel.ERROR
+        return h.model_copy(update={"level": level, "summary": summary[:200],
+                                    "last_error": (self.link_error or h.last_error)[:500],
+                                    "rate_hz": self.st.control_rate_hz})
+
+    def stop(self) -> None:
+        self.mode = s.RobotMode.IDLE
+        self.planner.stop_now()
+        self._send(0.0, 0.0)
+        if self.link is not None:
+            self.link.close()
+            self.link = None
