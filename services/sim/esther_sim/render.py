@@ -1,0 +1,785 @@
+"""Side-by-side stereo frames of a simulated ZED2 rig looking at the simulated court.
+
+The static hall is ray-traced once per rig, resolution and scene (already distorted by the lens,
+antialiased, lit and white-balanced) and cached; each frame then only composites the moving
+things (the ball, integrated over the exposure, and the distractors) into small patches and adds
+sensor noise. See services/sim/README.md ("Stereo rendering") for the API and conventions.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from esther_shared.config import ConfigError, read_mapping, validate
+from esther_shared.court import BALL_RADIUS_M
+from esther_shared.geometry import Pose, look_at, rodrigues, rot_z
+from esther_sim.render_box import RIGS_DIR, CalibrationBox, load_box_layout
+from esther_sim.render_scene import AMBIENT, DIFFUSE, LIGHT_DIR, OBJ_BOX, Scene, SceneOptions, ray_zcyl
+
+F64 = NDArray[np.float64]
+F32 = NDArray[np.float32]
+U8 = NDArray[np.uint8]
+
+# ZED2 side-by-side modes: per-eye size. The 2K and FHD modes are crops of the 2688x1520 sensor at
+# full resolution; HD bins a 2560x1440 crop 2x2 and VGA a 2688x1504 crop 4x4 (wider views).
+RESOLUTIONS: dict[str, tuple[int, int]] = {
+    "2K": (2208, 1242), "FHD": (1920, 1080), "HD": (1280, 720), "VGA": (672, 376),
+}
+SENSOR_PX = (2688, 1520)
+_MODES: dict[str, tuple[int, tuple[int, int]]] = {
+    "2K": (1, (2208, 1242)), "FHD": (1, (1920, 1080)), "HD": (2, (2560, 1440)), "VGA": (4, (2688, 1504)),
+}
+BALL_BGR = (0.12, 0.62, 1.0)  # orange felt: hue ~34 deg (OpenCV H ~17), saturation ~0.88
+# Felt scatters light from the hall's many fixtures nearly uniformly: the ball is shaded more
+# softly than the hard, flat surfaces (top ~1.02, underside ~0.88 of the court's brightness).
+BALL_AMBIENT, BALL_DIFFUSE = 0.88, 0.14
+_UNDISTORT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+
+
+def resolution_size(resolution: str) -> tuple[int, int]:
+    try:
+        return RESOLUTIONS[resolution.upper()]
+    except KeyError:
+        raise ValueError(f"unknown ZED resolution {resolution!r} (one of {list(RESOLUTIONS)})") from None
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """One eye at one resolution: OpenCV pinhole + radial-tangential distortion (k1 k2 p1 p2 k3)."""
+
+    K: F64
+    dist: F64
+    size: tuple[int, int]  # (width, height)
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+
+@dataclass(frozen=True)
+class EyeIntrinsics:
+    """An eye's calibration at FHD (1920x1080); the other modes follow from the sensor's crops and binning."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, float, float, float, float]  # k1 k2 p1 p2 k3
+
+    def at(self, resolution: str) -> CameraModel:
+        res = resolution.upper()
+        resolution_size(res)
+        bin_, (rw, rh) = _MODES[res]
+        ox, oy = (SENSOR_PX[0] - rw) / 2, (SENSOR_PX[1] - rh) / 2
+        xn = self.cx + (SENSOR_PX[0] - 1920) / 2  # principal point on the full sensor
+        yn = self.cy + (SENSOR_PX[1] - 1080) / 2
+        # A binned pixel u covers sensor pixels bin*u .. bin*u + bin-1: its centre is at bin*u + (bin-1)/2.
+        cx = (xn - ox - (bin_ - 1) / 2) / bin_
+        cy = (yn - oy - (bin_ - 1) / 2) / bin_
+        K = np.array([[self.fx / bin_, 0.0, cx], [0.0, self.fy / bin_, cy], [0.0, 0.0, 1.0]])
+        return CameraModel(K, np.asarray(self.dist, dtype=float), RESOLUTIONS[res])
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """The hall's light as this rig sees it: global gain, a linear gradient across the image,
+    lens vignetting and the camera's white balance (per-channel BGR gains)."""
+
+    gain: float = 1.0
+    gradient: tuple[float, float] = (0.0, 0.0)  # relative change from image centre to right / bottom edge
+    vignetting: float = 0.05  # relative fall-off at the image corners
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Shot noise (Poisson, from the electrons behind each digital number) plus read noise."""
+
+    read_noise_dn: float = 1.2
+    electrons_per_dn: float = 25.0  # at the rig's gain: sigma at 200 DN is sqrt(200/25) ~ 2.8 DN
+
+
+@dataclass(frozen=True)
+class SimRig:
+    """A simulated ZED2 rig: the true pose of its LEFT camera's optical frame in the world
+    (OpenCV: x right, y down, z forward) and its factory calibration.
+
+    Stereo extrinsics follow the ZED file's conventions: ``R = Rodrigues(stereo_rvec)`` maps
+    left-camera coordinates to right-camera ones and ``T = -(baseline, ty, tz)``, so
+    ``p_right = R @ p_left + T`` and the right eye sits ``baseline`` to the left eye's right.
+    """
+
+    id: str
+    serial: int
+    pose: Pose
+    left: EyeIntrinsics
+    right: EyeIntrinsics
+    baseline_m: float = 0.12
+    ty_m: float = 0.0
+    tz_m: float = 0.0
+    stereo_rvec: tuple[float, float, float] = (0.0, 0.0, 0.0)  # (RX, CV, RZ), rad
+    exposure_ms: float = 5.0
+    lighting: Lighting = field(default_factory=Lighting)
+    noise: SensorNoise = field(default_factory=SensorNoise)
+
+    def camera(self, resolution: str, eye: str = "left") -> CameraModel:
+        if eye not in ("left", "right"):
+            raise ValueError(f"eye must be 'left' or 'right', not {eye!r}")
+        return (self.left if eye == "left" else self.right).at(resolution)
+
+    def stereo_rt(self) -> tuple[F64, F64]:
+        """(R, T) with p_right = R @ p_left + T, metres."""
+        return rodrigues(self.stereo_rvec), -np.array([self.baseline_m, self.ty_m, self.tz_m])
+
+    def right_pose(self) -> Pose:
+        """The right camera's optical frame in the world."""
+        R, T = self.stereo_rt()
+        return self.pose @ Pose(R.T, -R.T @ T)
+
+    def eye_pose(self, eye: str) -> Pose:
+        return self.pose if eye == "left" else self.right_pose()
+
+
+# ---------------------------------------------------------------------------------------------
+# Rig layout files
+
+class _EyeFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    fx: float = Field(gt=100, lt=5000)
+    fy: float = Field(gt=100, lt=5000)
+    cx: float = Field(gt=0, lt=1920)
+    cy: float = Field(gt=0, lt=1080)
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+
+
+class _LightingFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    gain: float = Field(default=1.0, gt=0.2, lt=5.0)
+    gradient: tuple[float, float] = (0.0, 0.0)
+    vignetting: float = Field(default=0.05, ge=0.0, lt=0.5)
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+class _NoiseFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    read_noise_dn: float = Field(default=1.2, ge=0.0)
+    electrons_per_dn: float = Field(default=25.0, gt=0.0)
+
+
+class _RigFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: str = Field(min_length=1)
+    serial: int = Field(gt=0)
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    roll_deg: float = 0.0
+    left: _EyeFile
+    right: _EyeFile
+    baseline_mm: float = Field(default=120.0, gt=10, lt=1000)
+    ty_mm: float = 0.0
+    tz_mm: float = 0.0
+    stereo_rotation_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    exposure_ms: float = Field(default=5.0, gt=0.0, le=100.0)
+    lighting: _LightingFile = Field(default_factory=_LightingFile)
+    noise: _NoiseFile = Field(default_factory=_NoiseFile)
+
+
+class _LayoutFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    description: str = ""
+    calibration_box: str | None = None
+    rigs: list[_RigFile] = Field(min_length=1)
+
+
+def _rig_from_file(r: _RigFile) -> SimRig:
+    la = look_at(r.position, r.look_at)
+    pose = Pose(la.R @ rot_z(math.radians(r.roll_deg)), la.t)
+
+    def eye(e: _EyeFile) -> EyeIntrinsics:
+        return EyeIntrinsics(e.fx, e.fy, e.cx, e.cy, (e.k1, e.k2, e.p1, e.p2, e.k3))
+
+    return SimRig(
+        id=r.id, serial=r.serial, pose=pose, left=eye(r.left), right=eye(r.right),
+        baseline_m=r.baseline_mm / 1000.0, ty_m=r.ty_mm / 1000.0, tz_m=r.tz_mm / 1000.0,
+        stereo_rvec=r.stereo_rotation_rad, exposure_ms=r.exposure_ms,
+        lighting=Lighting(**r.lighting.model_dump()), noise=SensorNoise(**r.noise.model_dump()),
+    )
+
+
+def layout_path(name_or_path: str | Path) -> Path:
+    """A packaged layout by name (``court``, ``lab``) or a file path."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml", ".json") or p.exists():
+        return p
+    return RIGS_DIR / f"{name_or_path}.yaml"
+
+
+def load_rigs(name_or_path: str | Path = "court") -> list[SimRig]:
+    """The rigs of a layout file; ConfigError names the file and the field."""
+    p = layout_path(name_or_path)
+    layout = validate(_LayoutFile, read_mapping(p), str(p))
+    ids = [r.id for r in layout.rigs]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(str(p), "rigs.id", f"rig ids must be unique: {ids}")
+    return [_rig_from_file(r) for r in layout.rigs]
+
+
+def load_layout_box(name_or_path: str | Path = "court") -> CalibrationBox | None:
+    """The calibration box a layout file names (relative to the layout), or None."""
+    p = layout_path(name_or_path)
+    layout = validate(_LayoutFile, read_mapping(p), str(p))
+    if layout.calibration_box is None:
+        return None
+    return load_box_layout(p.parent / layout.calibration_box)
+
+
+# ---------------------------------------------------------------------------------------------
+# Distractors
+
+@dataclass(frozen=True)
+class Person:
+    """A person walking about: a body cylinder and a head. ``path(t)`` gives (x, y) on the floor."""
+
+    path: Callable[[float], tuple[float, float]]
+    height_m: float = 1.75
+    radius_m: float = 0.2
+    shirt_bgr: tuple[float, float, float] = (0.45, 0.32, 0.25)
+    trousers_bgr: tuple[float, float, float] = (0.12, 0.12, 0.14)
+    skin_bgr: tuple[float, float, float] = (0.45, 0.55, 0.70)
+
+
+@dataclass(frozen=True)
+class OrangeObject:
+    """A still orange thing of the ball's hue (a cone, a bucket): a cylinder standing on the floor."""
+
+    position: tuple[float, float]
+    radius_m: float = 0.12
+    height_m: float = 0.35
+    bgr: tuple[float, float, float] = (0.10, 0.55, 1.0)
+
+
+Distractor = Person | OrangeObject
+BallAt = Callable[[float], tuple[np.ndarray, bool]]
+
+
+class BallProjection(NamedTuple):
+    """True centroids of the ball's image in each eye (px, distorted images) and its apparent
+    radius in the left eye (px, from the silhouette's area)."""
+
+    left_px: F64
+    right_px: F64
+    radius_px: float
+
+
+# ---------------------------------------------------------------------------------------------
+# The static views, cached
+
+@dataclass
+class _EyeView:
+    cam: CameraModel
+    pose: Pose
+    norm: F32  # (H, W, 2) undistorted normalized coordinates of each pixel centre
+    lit: F32  # (H, W, 3) the static scene as the sensor sees it, before noise (may exceed 255)
+    illum: F32  # (H, W, 3) lighting x white balance at each pixel
+    depth: F32  # (H, W) distance to the opaque surface, m
+    net_alpha: F32
+    net_depth: F32
+    net_lit: F32  # (H, W, 3) the net's colour, lit
+
+
+_CACHE: OrderedDict[str, tuple[_EyeView, _EyeView]] = OrderedDict()
+_CACHE_SIZE = 12
+_BANKS: dict[tuple[int, int], F32] = {}
+_BANK_PAD = 64
+
+
+def _illumination(cam: CameraModel, light: Lighting) -> F32:
+    w, h = cam.size
+    u = (np.arange(w, dtype=np.float32) + 0.5) / w - 0.5
+    v = (np.arange(h, dtype=np.float32) + 0.5) / h - 0.5
+    gx, gy = light.gradient
+    grad = 1.0 + 2.0 * gx * u[None, :] + 2.0 * gy * v[:, None]
+    r2 = (u[None, :] ** 2 + v[:, None] ** 2) / 0.5
+    vig = 1.0 - light.vignetting * r2
+    base = (light.gain * grad * vig).astype(np.float32)
+    return base[:, :, None] * np.asarray(light.white_balance, dtype=np.float32)[None, None, :]
+
+
+def _rays(cam: CameraModel, pose: Pose, uv: F64) -> tuple[F64, F64]:
+    """Undistorted normalized coordinates (N, 2) and unit world directions (N, 3) of pixel points."""
+    n = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.dist, criteria=_UNDISTORT).reshape(-1, 2)
+    d = np.concatenate([n, np.ones((len(n), 1))], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.asarray(n, dtype=float), np.asarray(d @ pose.R.T, dtype=float)
+
+
+def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _EyeView:
+    w, h = cam.size
+    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    uv = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    n_px = len(uv)
+    norm = np.empty((n_px, 2), dtype=np.float32)
+    color = np.empty((n_px, 3), dtype=np.float32)
+    depth = np.empty(n_px, dtype=np.float32)
+    obj = np.empty(n_px, dtype=np.int32)
+    na = np.empty(n_px, dtype=np.float32)
+    nd = np.empty(n_px, dtype=np.float32)
+    nc = np.empty((n_px, 3), dtype=np.float32)
+    pix_angle = 1.0 / cam.fx
+    chunk = 1 << 17
+    for s in range(0, n_px, chunk):
+        e = min(n_px, s + chunk)
+        nrm, d = _rays(cam, pose, uv[s:e])
+        r = scene.trace(pose.t, d, pix_angle)
+        norm[s:e], color[s:e], depth[s:e], obj[s:e] = nrm, r.color, r.depth, r.obj
+        na[s:e], nd[s:e], nc[s:e] = r.net_alpha, r.net_depth, r.net_color
+
+    # Antialiasing: supersample pixels on an object's edge or a strong colour edge, and the tags.
+    img = color.reshape(h, w, 3)
+    ob = obj.reshape(h, w)
+    mark = np.zeros((h, w), dtype=bool)
+    for ax in (0, 1):
+        diff_o = np.diff(ob, axis=ax) != 0
+        diff_c = np.abs(np.diff(img, axis=ax)).max(axis=2) > 10.0
+        dm = diff_o | diff_c
+        if ax == 0:
+            mark[:-1] |= dm
+            mark[1:] |= dm
+        else:
+            mark[:, :-1] |= dm
+            mark[:, 1:] |= dm
+    mark |= ob == OBJ_BOX
+    idx = np.flatnonzero(mark.ravel())
+    ss = max(1, scene.options.supersample)
+    if ss > 1 and len(idx):
+        offs = (np.arange(ss) + 0.5) / ss - 0.5
+        ox, oy = np.meshgrid(offs, offs)
+        sub = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (ss*ss, 2)
+        per = max(1, chunk // (ss * ss))
+        for s in range(0, len(idx), per):
+            ii = idx[s:s + per]
+            pts = (uv[ii][:, None, :] + sub[None, :, :]).reshape(-1, 2)
+            _, d = _rays(cam, pose, pts)
+            r = scene.trace(pose.t, d, pix_angle / ss)
+            k = ss * ss
+            color[ii] = r.color.reshape(-1, k, 3).mean(axis=1)
+            a = r.net_alpha.reshape(-1, k)
+            na[ii] = a.mean(axis=1)
+            wsum = np.maximum(a.sum(axis=1, keepdims=True), 1e-9)
+            nc[ii] = (r.net_color.reshape(-1, k, 3) * a[:, :, None]).sum(axis=1) / wsum
+            nd[ii] = np.where(na[ii] > 0, r.net_depth.reshape(-1, k).min(axis=1), 1e9)
+
+    illum = _illumination(cam, light)
+    a3 = na.reshape(h, w, 1)
+    scene_img = color.reshape(h, w, 3) * (1.0 - a3) + nc.reshape(h, w, 3) * a3
+    return _EyeView(
+        cam=cam, pose=pose, norm=norm.reshape(h, w, 2), lit=(scene_img * illum).astype(np.float32),
+        illum=illum, depth=depth.reshape(h, w), net_alpha=na.reshape(h, w), net_depth=nd.reshape(h, w),
+        net_lit=(nc.reshape(h, w, 3) * illum).astype(np.float32),
+    )
+
+
+def _static_views(rig: SimRig, resolution: str, options: SceneOptions) -> tuple[_EyeView, _EyeView]:
+    key = repr((rig, resolution, options))
+    hit = _CACHE.get(key)
+    if hit is not None:
+        _CACHE.move_to_end(key)
+        return hit
+    scene = Scene(options)
+    views = (_trace_eye(rig.camera(resolution, "left"), rig.pose, rig.lighting, scene),
+             _trace_eye(rig.camera(resolution, "right"), rig.right_pose(), rig.lighting, scene))
+    _CACHE[key] = views
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return views
+
+
+def _noise_bank(h: int, w: int) -> F32:
+    """Unit Gaussian noise a little larger than a frame, shared by renderers of that size; each
+    frame reads it at a random offset (and flip), so consecutive frames get independent noise."""
+    bank = _BANKS.get((h, w))
+    if bank is None:
+        rng = np.random.default_rng(20231)
+        bank = rng.standard_normal((h + _BANK_PAD, w + _BANK_PAD, 3), dtype=np.float32)
+        _BANKS[(h, w)] = bank
+    return bank
+
+
+def clear_cache() -> None:
+    """Forget the traced static views and noise banks (memory)."""
+    _CACHE.clear()
+    _BANKS.clear()
+
+
+# ---------------------------------------------------------------------------------------------
+# The renderer
+
+class StereoRenderer:
+    """Renders side-by-side frames (H, 2W, 3) uint8 BGR, left eye on the left, for one rig.
+
+    ``seed`` fixes the noise sequence (frames are reproducible given the same calls);
+    ``lighting_jitter`` perturbs the rig's gain and white balance by that relative amount
+    (drawn from the seed), for variety between runs.
+    """
+
+    def __init__(self, rig: SimRig, resolution: str = "HD", seed: int = 0, scene: SceneOptions | None = None,
+                 *, noise: bool = True, lighting_jitter: float = 0.0) -> None:
+        self.resolution = resolution.upper()
+        self.width, self.height = resolution_size(self.resolution)
+        self.rng = np.random.default_rng(seed)
+        if lighting_jitter > 0:
+            j = self.rng.uniform(-lighting_jitter, lighting_jitter, 4)
+            light = rig.lighting
+            wb = tuple(float(c * (1 + x)) for c, x in zip(light.white_balance, j[1:], strict=True))
+            rig = replace(rig, lighting=replace(light, gain=light.gain * (1 + j[0]),
+                                                white_balance=(wb[0], wb[1], wb[2])))
+        self.rig = rig
+        self.scene = scene if scene is not None else SceneOptions()
+        self.noise = noise
+        self.views = _static_views(rig, self.resolution, self.scene)
+        h, w = self.height, self.width
+        self._lit = np.ascontiguousarray(np.concatenate([v.lit for v in self.views], axis=1))
+        self._static_u8 = np.clip(np.rint(self._lit), 0, 255).astype(np.uint8)
+        self._sigma = self._sigma_of(self._lit)
+        self._bank = _noise_bank(h, 2 * w) if noise else None
+
+    # -- geometry --------------------------------------------------------------------------
+
+    def camera(self, eye: str = "left") -> CameraModel:
+        return self.views[0 if eye == "left" else 1].cam
+
+    def _silhouette(self, view: _EyeView, c: F64, n: int = 96) -> tuple[F64, float, F64] | None:
+        """Centroid, area and outline (px) of the ball's image: the projected tangency circle."""
+        pc = view.pose.inverse().apply(c)
+        D = float(np.linalg.norm(pc))
+        if pc[2] <= BALL_RADIUS_M * 1.5 or D <= BALL_RADIUS_M * 1.01:
+            return None
+        # Tangent cone: the circle of tangency and its radius.
+        u = pc / D
+        q = pc * (1.0 - (BALL_RADIUS_M / D) ** 2)
+        rho = BALL_RADIUS_M * math.sqrt(1.0 - (BALL_RADIUS_M / D) ** 2)
+        a = np.cross(u, [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(u, a)
+        th = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+        ring = q + rho * (np.cos(th)[:, None] * a + np.sin(th)[:, None] * b)
+        if np.any(ring[:, 2] <= 1e-3):
+            return None
+        px, _ = cv2.projectPoints(ring.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), view.cam.K, view.cam.dist)
+        p = px.reshape(-1, 2)
+        x, y = p[:, 0], p[:, 1]
+        x1, y1 = np.roll(x, -1), np.roll(y, -1)
+        cross = x * y1 - x1 * y
+        area = 0.5 * cross.sum()
+        if abs(area) < 1e-12:
+            return None
+        cx = ((x + x1) * cross).sum() / (6 * area)
+        cy = ((y + y1) * cross).sum() / (6 * area)
+        return np.array([cx, cy]), abs(float(area)), np.asarray(p, dtype=float)
+
+    def project_ball(self, p_world: Any) -> BallProjection | None:
+        """True image centroids of a ball at ``p_world`` in both eyes and its left-eye radius (px);
+        None when the ball is behind either camera. Geometric: ignores occlusion and image bounds
+        (see ``in_image``)."""
+        c = np.asarray(p_world, dtype=float).reshape(3)
+        sl = self._silhouette(self.views[0], c)
+        sr = self._silhouette(self.views[1], c)
+        if sl is None or sr is None:
+            return None
+        return BallProjection(sl[0], sr[0], math.sqrt(sl[1] / math.pi))
+
+    def in_image(self, px: Any, margin: float = 0.0) -> bool:
+        u, v = np.asarray(px, dtype=float).reshape(2)
+        return bool(margin <= u < self.width - margin and margin <= v < self.height - margin)
+
+    # -- rendering -------------------------------------------------------------------------
+
+    def _sigma_of(self, values: F32) -> F32:
+        nz = self.rig.noise
+        v = np.clip(values, 0.0, 255.0)
+        return np.sqrt(nz.read_noise_dn**2 + v / nz.electrons_per_dn).astype(np.float32)
+
+    def render(self, t_capture: float, ball_at: BallAt | None = None, exposure_s: float | None = None,
+               distractors: Sequence[Distractor] = ()) -> U8:
+        """One side-by-side frame. The exposure (default the rig's) is centred on ``t_capture``;
+        ``ball_at(t) -> (position (3,), visible)`` is sampled across it for motion blur."""
+        exp = self.rig.exposure_ms / 1000.0 if exposure_s is None else float(exposure_s)
+        if not math.isfinite(exp) or exp < 0:
+            raise ValueError(f"exposure must be a non-negative time, not {exposure_s!r}")
+        h, w = self.height, self.width
+        if self._bank is not None:
+            dy, dx = (int(v) for v in self.rng.integers(0, _BANK_PAD + 1, 2))
+            noise = self._bank[dy:dy + h, dx:dx + 2 * w]
+            frame = np.asarray(cv2.add(cv2.multiply(noise, self._sigma), self._lit, dtype=cv2.CV_8U), dtype=np.uint8)
+        else:
+            noise = None
+            frame = self._static_u8.copy()
+
+        ball_samples: list[F64] = []
+        if ball_at is not None:
+            n_t = self._time_samples(t_capture, exp, ball_at)
+            times = [t_capture] if n_t == 1 else list(t_capture + exp * ((np.arange(n_t) + 0.5) / n_t - 0.5))
+            for t in times:
+                p, vis = ball_at(float(t))
+                p = np.asarray(p, dtype=float).reshape(3)
+                if vis and np.all(np.isfinite(p)):
+                    ball_samples.append(p)
+            n_samples = len(times)
+        else:
+            n_samples = 1
+        for e, view in enumerate(self.views):
+            self._composite(frame, e, view, t_capture, ball=ball_samples, n_samples=n_samples,
+                            distractors=distractors, noise=noise)
+        return frame
+
+    def _time_samples(self, t: float, exp: float, ball_at: BallAt) -> int:
+        """Enough samples across the exposure that the ball moves at most ~0.5 px between two."""
+        if exp <= 0:
+            return 1
+        ts = t + exp * np.linspace(-0.5, 0.5, 5)
+        pts = []
+        for tt in ts:
+            p, vis = ball_at(float(tt))
+            if vis and np.all(np.isfinite(p)):
+                pts.append(np.asarray(p, dtype=float).reshape(3))
+        if len(pts) < 2:
+            return 8 if pts else 1
+        cam = self.views[0].cam
+        pc = self.views[0].pose.inverse().apply(np.array(pts))
+        z = np.maximum(pc[:, 2], 0.1)
+        uv = cam.fx * pc[:, :2] / z[:, None]
+        length = float(np.linalg.norm(np.diff(uv, axis=0), axis=1).sum())
+        return int(np.clip(math.ceil(length / 0.5) + 1, 1, 96))
+
+    def _bbox(self, view: _EyeView, pts: F64, radius_m: float) -> tuple[int, int, int, int] | None:
+        """Pixel box (x0, y0, x1, y1) around the images of spheres at ``pts``, clipped; None if empty."""
+        pc = view.pose.inverse().apply(pts.reshape(-1, 3))
+        front = pc[:, 2] > 0.05
+        if not front.any():
+            return None
+        pc = pc[front]
+        # Sample each sphere's extremes along the camera axes, then project with distortion.
+        offs = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], dtype=float) * radius_m * 1.2
+        cloud = (pc[:, None, :] + offs[None]).reshape(-1, 3)
+        cloud = cloud[cloud[:, 2] > 0.02]
+        if len(cloud) == 0:
+            return None
+        px, _ = cv2.projectPoints(cloud.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), view.cam.K, view.cam.dist)
+        p = px.reshape(-1, 2)
+        w, h = view.cam.size
+        x0, y0 = np.floor(p.min(axis=0)) - 3
+        x1, y1 = np.ceil(p.max(axis=0)) + 4
+        x0, y0 = int(max(0, x0)), int(max(0, y0))
+        x1, y1 = int(min(w, x1)), int(min(h, y1))
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return x0, y0, x1, y1
+
+    def _composite(self, frame: U8, e: int, view: _EyeView, t: float, *, ball: list[F64], n_samples: int,
+                   distractors: Sequence[Distractor], noise: F32 | None) -> None:
+        items: list[tuple[Distractor | None, tuple[int, int, int, int]]] = []
+        ball_box = self._bbox(view, np.array(ball), BALL_RADIUS_M) if ball else None
+        for dis in distractors:
+            bb = self._distractor_bbox(view, dis, t)
+            if bb is not None:
+                items.append((dis, bb))
+        if ball_box is not None:
+            items.append((None, ball_box))  # the ball last: it is composited over what is in front
+        for group, (x0, y0, x1, y1) in _clusters(items):
+            self._composite_patch(frame, e, view, t, ball=ball, n_samples=n_samples, group=group,
+                                  box=(x0, y0, x1, y1), noise=noise)
+
+    def _composite_patch(self, frame: U8, e: int, view: _EyeView, t: float, *, ball: list[F64], n_samples: int,
+                         group: list[Distractor | None], box: tuple[int, int, int, int], noise: F32 | None) -> None:
+        x0, y0, x1, y1 = box
+        sl = (slice(y0, y1), slice(x0, x1))
+        lit = view.lit[sl].astype(np.float64)
+        depth = view.depth[sl].astype(np.float64)
+        net = (view.net_alpha[sl].astype(np.float64), view.net_depth[sl].astype(np.float64),
+               view.net_lit[sl].astype(np.float64))
+        illum = view.illum[sl].astype(np.float64)
+        nrm = view.norm[sl].astype(np.float64)
+        dc = np.concatenate([nrm, np.ones((*nrm.shape[:2], 1))], axis=2)
+        dc /= np.linalg.norm(dc, axis=2, keepdims=True)
+        dirs = dc @ view.pose.R.T  # (h, w, 3) world
+        o = view.pose.t
+        for dis in group:
+            if dis is None:
+                cov, col, t_hit = self._ball_coverage(view, o, dirs, ball, n_samples=n_samples, depth=depth,
+                                                     origin=(x0, y0))
+                self._blend(lit, depth, net, t_hit=t_hit, cov=cov, col_acc=col * illum, opaque=False)
+            else:
+                t_hit, col = self._trace_distractor(dis, t, o, dirs)
+                self._blend(lit, depth, net, t_hit=t_hit, cov=np.isfinite(t_hit).astype(float),
+                            col_acc=col * illum, opaque=True)
+        xs = slice(x0 + e * self.width, x1 + e * self.width)
+        if noise is not None:
+            n = noise[y0:y1, xs].astype(np.float64)
+            out = lit + n * self._sigma_of(lit.astype(np.float32))
+        else:
+            out = lit
+        frame[y0:y1, xs] = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+    @staticmethod
+    def _blend(lit: F64, depth: F64, layer: tuple[F64, F64, F64], *, t_hit: F64, cov: F64,
+               col_acc: F64, opaque: bool) -> None:
+        """Composite a layer with coverage ``cov`` and premultiplied colour ``col_acc`` (for the
+        ball) or plain colour (``opaque``) at distance ``t_hit`` into the static patch, in place.
+        ``layer`` is the net's (alpha, distance, lit colour) on the patch."""
+        alpha, net_depth, net_lit = layer
+        a_eff = np.where((net_depth < t_hit) & (alpha > 0), alpha, 0.0)
+        one = np.maximum(1.0 - a_eff, 1e-6)
+        bg = np.where(a_eff[..., None] > 0, (lit - a_eff[..., None] * net_lit) / one[..., None], lit)
+        if opaque:
+            cov = np.where(t_hit < depth, cov, 0.0)
+        premult = col_acc * cov[..., None] if opaque else col_acc
+        lit += (1.0 - a_eff)[..., None] * (premult - cov[..., None] * bg)
+        if opaque:
+            front = cov > 0
+            depth[front] = t_hit[front]
+
+    def _ball_coverage(self, view: _EyeView, o: F64, dirs: F64, ball: list[F64], *, n_samples: int,
+                       depth: F64, origin: tuple[int, int]) -> tuple[F64, F64, F64]:
+        """Mean coverage, premultiplied colour and distance of the ball over the exposure, on the
+        patch whose top-left pixel is ``origin``."""
+        shp = dirs.shape[:2]
+        cov = np.zeros(shp)
+        col = np.zeros((*shp, 3))
+        t_min = np.full(shp, np.inf)
+        albedo = 255.0 * np.asarray(BALL_BGR)
+        centres = np.array(ball)
+        pc = view.pose.inverse().apply(centres)
+        front = pc[:, 2] > BALL_RADIUS_M * 1.5
+        if not front.any():
+            return cov, col, t_min
+        px = np.full((len(ball), 2), np.nan)
+        pr, _ = cv2.projectPoints(pc[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), view.cam.K, view.cam.dist)
+        px[front] = pr.reshape(-1, 2)
+        # Pixels per radian near the ball: antialiasing works on the angular distance to the silhouette.
+        mid = pc[len(ball) // 2]
+        ppr = view.cam.fx / max(1.0 + float(np.sum((mid[:2] / max(mid[2], 1e-3)) ** 2)), 1.0)
+        h, w = shp
+        for c, p_px, ok in zip(centres, px, front, strict=True):
+            if not ok:
+                continue
+            v = c - o
+            D = float(np.linalg.norm(v))
+            alpha_ang = math.asin(min(BALL_RADIUS_M / D, 1.0))
+            rad = alpha_ang * ppr * 1.3 + 3.0
+            u0 = int(max(0, math.floor(p_px[0] - rad) - origin[0]))
+            u1 = int(min(w, math.ceil(p_px[0] + rad) + 1 - origin[0]))
+            v0 = int(max(0, math.floor(p_px[1] - rad) - origin[1]))
+            v1 = int(min(h, math.ceil(p_px[1] + rad) + 1 - origin[1]))
+            if u1 <= u0 or v1 <= v0:
+                continue
+            sub = (slice(v0, v1), slice(u0, u1))
+            dd = dirs[sub]
+            u = v / D
+            cosang = dd @ u
+            sinang = np.linalg.norm(np.cross(dd, u), axis=2)
+            ang = np.arctan2(sinang, cosang)
+            k = np.clip((alpha_ang - ang) * ppr + 0.5, 0.0, 1.0)
+            b = cosang * D
+            disc = b * b - (D * D - BALL_RADIUS_M**2)
+            t_hit = b - np.sqrt(np.maximum(disc, 0.0))
+            k = np.where((t_hit < depth[sub]) & (cosang > 0), k, 0.0)
+            if not k.any():
+                continue
+            p = o + t_hit[..., None] * dd
+            n = (p - c) / BALL_RADIUS_M
+            n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-9)
+            sh = BALL_AMBIENT + BALL_DIFFUSE * np.clip(n @ LIGHT_DIR, 0.0, None)
+            cov[sub] += k
+            col[sub] += k[..., None] * sh[..., None] * albedo
+            t_min[sub] = np.where(k > 0, np.minimum(t_min[sub], t_hit), t_min[sub])
+        return cov / n_samples, col / n_samples, t_min
+
+    def _distractor_bbox(self, view: _EyeView, dis: Distractor, t: float) -> tuple[int, int, int, int] | None:
+        if isinstance(dis, Person):
+            x, y = dis.path(t)
+            r, hgt = dis.radius_m, dis.height_m
+        else:
+            (x, y), r, hgt = dis.position, dis.radius_m, dis.height_m
+        zs = np.linspace(0.0, hgt, 5)
+        pts = np.array([[x, y, z] for z in zs])
+        return self._bbox(view, pts, r * 1.2)
+
+    @staticmethod
+    def _trace_distractor(dis: Distractor, t: float, o: F64, dirs: F64) -> tuple[F64, F64]:
+        """Distance (inf = miss) and colour (scene units, before lighting) of a distractor."""
+        shp = dirs.shape[:2]
+        d = dirs.reshape(-1, 3)
+        o2 = np.broadcast_to(o.reshape(1, 3), d.shape)
+        if isinstance(dis, Person):
+            x, y = dis.path(t)
+            hips, head_r = 0.95, 0.11
+            body_top = dis.height_m - 2 * head_r - 0.05
+            t_b, n_b = ray_zcyl(o2, d, (x, y), dis.radius_m, (0.0, body_top))
+            z_b = o2[:, 2] + np.where(np.isfinite(t_b), t_b, 0.0) * d[:, 2]
+            col_b = np.where((z_b > hips)[:, None], np.array(dis.shirt_bgr), np.array(dis.trousers_bgr))
+            hc = np.array([x, y, dis.height_m - head_r])
+            v = hc - o
+            bq = d @ v
+            disc = bq * bq - (v @ v - head_r**2)
+            t_h = np.where(disc > 0, bq - np.sqrt(np.maximum(disc, 0.0)), np.inf)
+            t_h = np.where(t_h > 0, t_h, np.inf)
+            n_h = (o2 + np.where(np.isfinite(t_h), t_h, 0.0)[:, None] * d - hc) / head_r
+            use_h = t_h < t_b
+            t_hit = np.where(use_h, t_h, t_b)
+            n = np.where(use_h[:, None], n_h, n_b)
+            col = np.where(use_h[:, None], np.array(dis.skin_bgr), col_b)
+        else:
+            (x, y) = dis.position
+            t_hit, n = ray_zcyl(o2, d, (x, y), dis.radius_m, (0.0, dis.height_m))
+            col = np.broadcast_to(np.array(dis.bgr), d.shape)
+        sh = AMBIENT + DIFFUSE * np.clip(n @ LIGHT_DIR, 0.0, None)
+        return t_hit.reshape(shp), (255.0 * col * sh[:, None]).reshape((*shp, 3))
+
+
+def _clusters(items: list[tuple[Distractor | None, tuple[int, int, int, int]]]
+              ) -> list[tuple[list[Distractor | None], tuple[int, int, int, int]]]:
+    """Group objects whose pixel boxes overlap, so each group is composited in one patch (in order)."""
+    groups: list[tuple[list[Distractor | None], tuple[int, int, int, int]]] = [([obj], bb) for obj, bb in items]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(groups)):
+            for j in range(i + 1, len(groups)):
+                a, b = groups[i][1], groups[j][1]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    box = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    groups[i] = (groups[i][0] + groups[j][0], box)
+                    del groups[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return groups
+
+
+def default_box() -> CalibrationBox:
+    """The packaged calibration box placement (``rigs/calibration_box.yaml``)."""
+    return load_box_layout()
+
+
+def scene_with_box(box: CalibrationBox | None = None, **kw: Any) -> SceneOptions:
+    """Scene options with the calibration box in place (the packaged placement by default)."""
+    return SceneOptions(calibration_box=box or default_box(), **kw)
+
+
+def rigs_dir() -> Path:
+    return RIGS_DIR
