@@ -189,3 +189,23 @@ def test_flight_is_cheap() -> None:
     f = BallFlight(0.0, (7.9, 0.0, 1.3), (-5.0, -0.7, 5.5), (0.0, -60.0, 0.0), hall=FLOOR)
     f.advance(2.5)
     assert f.steps < 60
+
+
+def test_a_fast_ball_cannot_pass_through_the_net_between_samples() -> None:
+    """Integrator steps span metres at 26 m/s: the sheet (a ball radius thick) must still stop it."""
+    f = BallFlight(0.0, (0.0, -1.13, 1.3), (26.0, 0.0, 0.0), (0.0, 0.0, 0.0), hall=FLOOR)
+    ev = f.advance(2.0)
+    assert ev[0].kind == FlightEventKind.NET
+    assert ev[0].position[0] == pytest.approx(court.NET_X_M - court.BALL_RADIUS_M, abs=1e-6)
+    # Balls from far away across the cord's height: below it they stop, at it they are deflected,
+    # above it they go over untouched; none goes through.
+    seen = set()
+    for z0 in np.linspace(2.09, 2.17, 41):
+        f = BallFlight(0.0, (0.0, 0.0, float(z0)), (26.0, 0.0, 0.0), (0.0, 0.0, 0.0), hall=FLOOR)
+        first = f.advance(2.0)[0]
+        seen.add(first.kind)
+        if first.kind == FlightEventKind.BOUNCE:
+            assert first.position[0] > court.NET_X_M
+        else:
+            assert abs(first.position[0] - court.NET_X_M) <= court.BALL_RADIUS_M + 1e-9
+    assert seen == {FlightEventKind.NET, FlightEventKind.TAPE, FlightEventKind.BOUNCE}

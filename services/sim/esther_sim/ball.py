@@ -352,7 +352,9 @@ class BallFlight:
                     if tw < best_t:
                         best_t, best_kind, best_info = tw, "wall", w
 
-        # Net: sample the step where it comes near the net plane (a grazing pass can dip in and out).
+        # Net: sample the ball's clearance to the net (sheet and cord) where the step comes near it, at
+        # most a ball radius of x apart and at the instant the centre crosses the net's plane (where a
+        # ball going through the sheet has clearance 0, and a grazing one its smallest clearance).
         net = self.hall.net if self.hall is not None else None
         if net is not None:
             x0, xe = float(seg.y0[0]), float(y1[0])
@@ -361,13 +363,15 @@ class BallFlight:
                 def gn(t: float) -> float:
                     p = seg.at(t)
                     return net.clearance(p[0], p[1], p[2]) - r
-                n = 16
+                n = min(400, max(8, math.ceil(abs(xe - x0) / r) + 1))
                 ts = [t0 + (t1 - t0) * i / n for i in range(n + 1)]
+                if (x0 - net.x_m) * (xe - net.x_m) < 0.0:
+                    ts = sorted([*ts, self._root(lambda t: seg.comp(t, 0) - net.x_m, t0, t1)])
                 prev = gn(ts[0])
                 for ta, tb in itertools.pairwise(ts):
                     cur = gn(tb)
-                    if prev > 0.0 and cur <= 0.0:
-                        tn = self._root(gn, ta, tb)
+                    if prev > 0.0 >= cur:
+                        tn = self._root(gn, ta, tb) if cur < 0.0 else tb
                         if tn < best_t:
                             best_t, best_kind = tn, "net"
                         break
