@@ -23,6 +23,7 @@ from esther_sim.sensors import (
     LidarModel,
     LidarParams,
     Panel,
+    encoder_sample,
     load_map,
     map_path,
     pack_points,
@@ -71,6 +72,9 @@ def test_encoder_counts_integrate_to_the_wheel_travel() -> None:
     assert (travel_r - travel_l) / CHAIR.track_m == pytest.approx(plant.state.yaw, abs=1e-4)
     # quantisation: the floor of the true count
     assert last.left_counts == math.floor(plant.motor_turns()[0] * CHAIR.encoder_cpr)
+    assert decode(EncoderSample, encode(last)) == last
+    with pytest.raises(ValueError, match="non-finite"):
+        encoder_sample(1.0, (math.inf, 0.0))
 
 
 def test_encoders_overcount_when_the_wheels_spin() -> None:
@@ -96,6 +100,9 @@ def test_imu_at_rest_reads_g_and_its_noise_matches_the_settings() -> None:
     assert np.abs(gyr.mean(axis=0)).max() < 4 * sigma_g / math.sqrt(n) + 2e-4
     assert acc.std(axis=0) == pytest.approx([sigma_a] * 3, rel=0.05)
     assert gyr.std(axis=0) == pytest.approx([sigma_g] * 3, rel=0.05)
+    assert decode(ImuSample, encode(samples[0])) == samples[0]  # a valid message on the bus
+    with pytest.raises(ValueError, match="non-finite"):
+        imu.sample(1.0, math.nan, (0.0, 0.0))
 
 
 def test_imu_bias_walks_with_the_set_density() -> None:

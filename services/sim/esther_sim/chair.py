@@ -75,8 +75,9 @@ class ChairPlantParams:
     # Traction dips up to this share below nominal along the path; 0 makes the court uniform.
     friction_variation: float = 0.05
     friction_correlation_s: float = 0.5
-    # Internal step: 2 ms resolves the 50 ms motor response (integrated exactly) and slip onsets.
-    max_substep_s: float = 0.002
+    # Internal step: 2.5 ms (the IMU's period) resolves the 50 ms motor response (integrated
+    # exactly) and slip onsets.
+    max_substep_s: float = 0.0025
     # ODrive axis watchdog: a motor whose setpoint is older than this is commanded to zero. Longer
     # than the microcontroller's own watchdog (the base driver's, 200 ms), a last line of defence.
     watchdog_timeout_s: float | None = 1.0

@@ -114,8 +114,11 @@ class EncoderParams:
 
 def encoder_sample(t: float, motor_turns: tuple[float, float], params: EncoderParams | None = None) -> EncoderSample:
     p = params or EncoderParams()
-    return EncoderSample(stamp=t, left_counts=math.floor(motor_turns[0] * p.counts_per_rev),
-                         right_counts=math.floor(motor_turns[1] * p.counts_per_rev))
+    if not (math.isfinite(t) and math.isfinite(motor_turns[0]) and math.isfinite(motor_turns[1])):
+        raise ValueError(f"encoder sample of non-finite input at t={t}: {motor_turns}")
+    # Checked above: built without pydantic's re-validation (a third of the sensors' cost).
+    return EncoderSample.model_construct(stamp=float(t), left_counts=math.floor(motor_turns[0] * p.counts_per_rev),
+                                         right_counts=math.floor(motor_turns[1] * p.counts_per_rev))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -175,9 +178,12 @@ class ImuModel:
         """One sample of a chair moving in the plane: yaw rate and (forward, left) acceleration."""
         n, b = self._draw()
         self._current_bias = b
-        return ImuSample(stamp=t, gyro=(n[0] + b[0], n[1] + b[1], n[2] + b[2] + omega),
-                         accel=(n[3] + b[3] + accel_body[0], n[4] + b[4] + accel_body[1],
-                                n[5] + b[5] + self.params.gravity_mps2))
+        gyro = (n[0] + b[0], n[1] + b[1], n[2] + b[2] + omega)
+        accel = (n[3] + b[3] + accel_body[0], n[4] + b[4] + accel_body[1], n[5] + b[5] + self.params.gravity_mps2)
+        if not all(map(math.isfinite, (t, *gyro, *accel))):
+            raise ValueError(f"IMU sample of non-finite input at t={t}: omega={omega}, accel={accel_body}")
+        # Checked above: built without pydantic's re-validation (a third of the sensors' cost).
+        return ImuSample.model_construct(stamp=float(t), gyro=gyro, accel=accel)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -352,9 +358,11 @@ class LidarModel:
 
 
 class ChairWithSensors:
-    """Steps a :class:`ChairPlant` to each sensor sample's time; ``advance(t)`` returns the messages
-    due in (previous t, t], in time order. LiDAR scans are stamped at the start of their revolution
-    and returned when it completes."""
+    """Steps a :class:`ChairPlant` to each IMU and LiDAR sample's time; ``advance(t)`` returns the
+    messages due in (previous t, t], in time order. Encoder samples in between are interpolated
+    linearly from the wheel angles at the plant's stops (off by under a micrometre of travel at
+    the wheel's 12 m/s^2 spin-up, far below one count). LiDAR scans are stamped at the start of
+    their revolution and returned when it completes."""
 
     def __init__(self, plant: ChairPlant, rng: np.random.Generator, *, hall: HallMap | None = None,
                  encoder: EncoderParams | None = None, imu: ImuParams | None = None,
@@ -366,36 +374,47 @@ class ChairWithSensors:
                       if with_lidar else None)
         self._t0 = plant.state.t
         self._k = {"encoder": 1, "imu": 1, "lidar": 1}
-        self._periods = {"encoder": 1.0 / self.encoder_params.rate_hz, "imu": 1.0 / self.imu.params.rate_hz}
-        if self.lidar is not None:
-            self._periods["lidar"] = self.lidar.period_s
+        self._periods = {"encoder": 1.0 / self.encoder_params.rate_hz, "imu": 1.0 / self.imu.params.rate_hz,
+                         "lidar": self.lidar.period_s if self.lidar is not None else math.inf}
         self._due = {name: self._t0 + period for name, period in self._periods.items()}
         s = plant.state
         self._lidar_start = (s.x, s.y, s.yaw)
+        self._last = (s.t, plant.motor_turns())
         self.last_points: NDArray[np.float32] | None = None
+
+    def _bump(self, name: str) -> None:
+        self._k[name] += 1
+        self._due[name] = self._t0 + self._k[name] * self._periods[name]
 
     def advance(self, t: float) -> list[Message]:
         out: list[Message] = []
         due = self._due
+        eps = 1e-12
+        plant = self.plant
         while True:
-            ts = min(due.values())
-            if ts > t + 1e-12:
-                break
-            name = min(due, key=due.__getitem__)
-            self.plant.advance(ts)
-            self._k[name] += 1
-            due[name] = self._t0 + self._k[name] * self._periods[name]
-            s = self.plant.state
-            if name == "encoder":
-                out.append(encoder_sample(ts, self.plant.motor_turns(), self.encoder_params))
-            elif name == "imu":
-                out.append(self.imu.sample(ts, s.omega, s.accel_body))
-            elif self.lidar is not None:
+            stop = min(due["imu"], due["lidar"], t)
+            plant.advance(stop)
+            t_prev, turns_prev = self._last
+            turns = plant.motor_turns()
+            while due["encoder"] <= stop + eps:
+                te = due["encoder"]
+                f = (te - t_prev) / (stop - t_prev) if stop - t_prev > eps else 1.0
+                interp = (turns_prev[0] + f * (turns[0] - turns_prev[0]),
+                          turns_prev[1] + f * (turns[1] - turns_prev[1]))
+                out.append(encoder_sample(te, interp, self.encoder_params))
+                self._bump("encoder")
+            self._last = (stop, turns)
+            s = plant.state
+            if due["imu"] <= stop + eps:
+                out.append(self.imu.sample(due["imu"], s.omega, s.accel_body))
+                self._bump("imu")
+            if self.lidar is not None and due["lidar"] <= stop + eps:
                 end = (s.x, s.y, s.yaw)
                 pts = self.lidar.scan(self._lidar_start, end)
                 self.last_points = pts
                 period = self.lidar.period_s
-                out.append(pack_points(pts, ts - period, period))
+                out.append(pack_points(pts, due["lidar"] - period, period))
                 self._lidar_start = end
-        self.plant.advance(t)
-        return out
+                self._bump("lidar")
+            if stop >= t - eps:
+                return out
