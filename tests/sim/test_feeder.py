@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from esther_shared.config import ConfigError
-from esther_sim.feeder import Dist, Feeder, load_scenario, plane_truth, scenario_names
+from esther_sim.feeder import Dist, Feeder, interception_statistics, load_scenario, plane_truth, scenario_names
 from esther_sim.reach import (
     REACH_TOLERANCE_M,
     SHOULDER_HEIGHT_M,
@@ -20,12 +20,6 @@ from esther_sim.reach import (
 )
 
 SCENARIOS = ("court-8m", "court-12m", "lab-launcher", "lab-human")
-
-
-def _bench() -> object:
-    from esther_stack.commands import bench_feeder
-
-    return bench_feeder
 
 
 def test_the_four_scenarios_load_by_name_and_by_path(tmp_path: Path) -> None:
@@ -126,8 +120,7 @@ def test_launches_are_reproducible_from_the_seed() -> None:
 
 def test_court_8m_reproduces_the_interception_plane_statistics() -> None:
     """REFERENCE.md: every figure within 20% (the benchmark's check), every ball bounces once."""
-    bench = _bench()
-    result = bench.feeder_statistics("court-8m", 200, 0)  # type: ignore[attr-defined]
+    result = interception_statistics("court-8m", 200, 0)
     comp = result["reference_comparison"]
     assert set(comp) >= {"lateral_std_m", "lateral_iqr_m", "height_mean_m", "height_std_m", "time_min_s",
                          "time_max_s", "time_mode_s", "share_needing_move", "launch_speed_mps", "distance_m"}
@@ -140,8 +133,7 @@ def test_court_8m_reproduces_the_interception_plane_statistics() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["court-12m", "lab-launcher", "lab-human"])
 def test_other_scenarios_reproduce_table_one(name: str) -> None:
-    bench = _bench()
-    result = bench.feeder_statistics(name, 300, 0)  # type: ignore[attr-defined]
+    result = interception_statistics(name, 300, 0)
     comp = result["reference_comparison"]
     for k in ("distance_m", "launch_speed_mps", "lateral_std_m", "lateral_iqr_m"):
         assert comp[k]["within_tolerance"], (k, comp[k])

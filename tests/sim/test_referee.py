@@ -94,7 +94,8 @@ def test_the_record_is_json_and_gives_the_outcome_message() -> None:
     msg = rec.outcome_event()
     assert decode(TrialEvent, encode(msg)) == msg
     assert msg.kind == TrialEventKind.OUTCOME and msg.outcome == TrialOutcome.SUCCESS
-    kinds = {trial_event(e, rec.trial).kind for e in events if trial_event(e, rec.trial) is not None}
+    mapped = [trial_event(e, rec.trial) for e in events]
+    kinds = {m.kind for m in mapped if m is not None}
     assert {TrialEventKind.BOUNCE, TrialEventKind.CROSS_PLANE} <= kinds
 
 
