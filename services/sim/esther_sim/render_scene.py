@@ -63,14 +63,15 @@ class Clutter:
     bgr: tuple[float, float, float]  # reflectance 0..1
 
 
+# The furniture of maps/indoor-court.yaml (the LiDAR's hall), plus smaller things a camera sees.
 DEFAULT_CLUTTER: tuple[Clutter, ...] = (
-    Clutter((2.0, 8.7, 0.0), (6.0, 9.1, 0.45), (0.35, 0.40, 0.45)),  # players' bench (grey)
-    Clutter((2.0, -9.1, 0.0), (6.0, -8.7, 0.45), (0.35, 0.40, 0.45)),
-    Clutter((11.4, -8.3, 0.0), (12.2, -7.5, 2.0), (0.18, 0.28, 0.18)),  # umpire's chair (dark green)
+    Clutter((11.4, 7.0, 0.0), (12.4, 7.8, 2.0), (0.18, 0.28, 0.18)),  # umpire's chair (dark green)
+    Clutter((9.5, 7.6, 0.0), (11.0, 8.1, 0.5), (0.35, 0.40, 0.45)),  # players' bench (grey)
+    Clutter((-4.52, -6.0, 0.0), (-4.48, 6.0, 1.0), (0.30, 0.22, 0.16)),  # spectator barrier (navy board)
     Clutter((20.5, 6.5, 0.0), (21.0, 7.0, 0.9), (0.55, 0.55, 0.55)),  # ball basket (grey mesh)
-    Clutter((-5.6, 7.6, 0.0), (-5.2, 8.0, 1.1), (0.80, 0.70, 0.65)),  # water cooler (pale blue)
-    Clutter((-5.9, -4.0, 0.0), (-5.3, 0.0, 0.9), (0.20, 0.20, 0.22)),  # folded chairs (black)
-    Clutter((14.0, 8.8, 0.0), (14.8, 9.2, 0.35), (0.25, 0.18, 0.40)),  # kit bag (dark purple-red)
+    Clutter((-5.9, 7.6, 0.0), (-5.5, 8.0, 1.1), (0.80, 0.70, 0.65)),  # water cooler (pale blue)
+    Clutter((-6.2, -4.0, 0.0), (-5.6, 0.0, 0.9), (0.20, 0.20, 0.22)),  # folded chairs (black)
+    Clutter((14.0, 8.4, 0.0), (14.8, 8.8, 0.35), (0.25, 0.18, 0.40)),  # kit bag (dark purple-red)
     Clutter((29.9, -2.0, 2.5), (30.17, 2.0, 4.0), (0.08, 0.08, 0.08)),  # scoreboard on the far wall
 )
 
@@ -84,9 +85,10 @@ class SceneOptions:
     net: bool = True
     clutter: tuple[Clutter, ...] = DEFAULT_CLUTTER
     calibration_box: CalibrationBox | None = None
-    # The hall: ITF recommends 6.40 m behind each baseline and 3.66 m beside the doubles lines.
-    hall_lo: tuple[float, float, float] = (-6.4, -9.6, 0.0)
-    hall_hi: tuple[float, float, float] = (COURT_LENGTH_M + 6.4, 9.6, 10.0)
+    # The hall of maps/indoor-court.yaml: 6.40 m behind each baseline, 3.66 m beside the doubles
+    # lines (on the right the divider curtain, drawn as the wall), 8 m high.
+    hall_lo: tuple[float, float, float] = (-6.4, -9.145, 0.0)
+    hall_hi: tuple[float, float, float] = (COURT_LENGTH_M + 6.4, 9.145, 8.0)
     supersample: int = 4  # n x n samples on edges and on the calibration box (antialiasing)
     texture: float = 0.03  # amplitude of the court surface's fine grain
 

@@ -1,6 +1,7 @@
 # Six ZED2 rigs on 4 m tripods around ESTHER's indoor court (world frame: origin at the centre mark of
 # the robot's baseline, x toward the net, y to the robot's left, z up). Two behind the robot's baseline,
-# two beside its half, two beside the net looking along the ball's path from the far side.
+# two beside its half, two beside the net looking along the ball's path from the far side; all inside
+# the hall of maps/indoor-court.yaml, the two at the back behind the spectator barrier.
 # position: the left camera's optical centre; look_at: a point on its optical axis; roll_deg about it.
 # left/right: each eye's factory calibration at FHD (1920x1080) in pixels, radial-tangential distortion;
 # the 2K/HD/VGA modes follow from the sensor's crops and binning (esther_sim.render.EyeIntrinsics.at).
@@ -11,7 +12,7 @@ calibration_box: calibration_box.yaml
 rigs:
   - id: rig1
     serial: 28100101
-    position: [-4.5, -6.0, 4.0]
+    position: [-5.2, -6.5, 4.0]
     look_at: [5.0, 0.0, 0.8]
     roll_deg: 0.62
     left: {fx: 1058.13, fy: 1059.54, cx: 968.25, cy: 536.77, k1: -0.03929, k2: 0.00802, p1: -0.00024, p2: -0.000226, k3: -0.004893}
@@ -25,7 +26,7 @@ rigs:
     noise: {read_noise_dn: 1.2, electrons_per_dn: 25.0}
   - id: rig2
     serial: 28100118
-    position: [-4.5, 6.0, 4.0]
+    position: [-5.2, 6.5, 4.0]
     look_at: [5.0, 0.0, 0.8]
     roll_deg: -1.24
     left: {fx: 1063.86, fy: 1064.27, cx: 968.22, cy: 541.46, k1: -0.04431, k2: 0.01191, p1: -1.2e-05, p2: -0.000178, k3: -0.004236}
