@@ -55,6 +55,7 @@ class TrackSettings(BaseModel):
     init_window_s: float = Field(default=_T.init_window_s, gt=0.0, le=1.0)
     init_chi2_per_dof: float = Field(default=_T.init_chi2_per_dof, gt=0.0)
     init_spin_std_radps: float = Field(default=_T.init_spin_std_radps, ge=0.0)
+    init_side_spin_std_radps: float = Field(default=_T.init_side_spin_std_radps, ge=0.0)
     init_rifle_spin_std_radps: float = Field(default=_T.init_rifle_spin_std_radps, ge=0.0)
     gap_s: float = Field(default=_T.gap_s, gt=0.0, le=5.0)
     # Rigs on Wi-Fi arrive 40-100 ms late; 0.6 s leaves room for a stalled link.
@@ -71,6 +72,7 @@ class TrackSettings(BaseModel):
         return TrackerConfig(
             gate_nis=self.gate_nis, init_count=self.init_count, init_window_s=self.init_window_s,
             init_chi2_per_dof=self.init_chi2_per_dof, init_spin_std_radps=self.init_spin_std_radps,
+            init_side_spin_std_radps=self.init_side_spin_std_radps,
             init_rifle_spin_std_radps=self.init_rifle_spin_std_radps, gap_s=self.gap_s,
             history_s=self.history_s, min_detections_confident=self.min_detections_confident,
             confident_point_std_m=self.confident_point_std_m, confident_time_std_s=self.confident_time_std_s,

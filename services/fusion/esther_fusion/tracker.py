@@ -45,8 +45,9 @@ class TrackerConfig:
     init_chi2_per_dof: float = 4.0  # mean squared normalised residual of the start-up fit
     init_min_speed_mps: float = 1.0  # a ball at rest or rolling is not a flight
     init_max_speed_mps: float = 70.0  # faster than any serve: an association of unrelated blobs
-    init_spin_std_radps: float = 100.0  # prior on spin across the flight: flat to 25 rev/s top/slice
-    init_rifle_spin_std_radps: float = 20.0  # about the flight direction: strokes barely make it
+    init_spin_std_radps: float = 100.0  # about the horizontal across the path: flat to 25 rev/s top/slice
+    init_side_spin_std_radps: float = 20.0  # about the vertical (sidespin): ~3 rev/s, ground strokes add little
+    init_rifle_spin_std_radps: float = 10.0  # about the heading: strokes and launchers barely make it
     init_pos_inflate: float = 2.0  # the fit ignores the change of drag in its window
     gap_s: float = 0.3  # no fused fix for this long: the ball is lost
     history_s: float = 0.6  # late fixes up to this much older than the newest are replayed
@@ -151,9 +152,14 @@ def fit_start(fixes: list[Fix], model: BallModel, cfg: TrackerConfig) -> tuple[G
     x[:6] = sol
     P = np.zeros((N_STATE, N_STATE))
     P[:6, :6] = cov * cfg.init_pos_inflate
-    u = sol[3:] / speed
-    P[6:, 6:] = (cfg.init_spin_std_radps**2 * (np.eye(3) - np.outer(u, u))
-                 + cfg.init_rifle_spin_std_radps**2 * np.outer(u, u))
+    # Spin prior in the flight's horizontal frame: heading h, across = z x h, vertical z.
+    h = np.array([sol[3], sol[4], 0.0])
+    h = h / float(np.linalg.norm(h)) if float(np.linalg.norm(h)) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    across = np.cross(up, h)
+    P[6:, 6:] = (cfg.init_spin_std_radps**2 * np.outer(across, across)
+                 + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
+                 + cfg.init_rifle_spin_std_radps**2 * np.outer(h, h))
     return Gaussian(x, P), chi2 / dof
 
 
