@@ -249,6 +249,7 @@ class LidarModel:
         # unit beam directions in the sensor frame, (columns x rings, 3), firing order
         self.directions = np.column_stack((self._cos_el * np.cos(self._az), self._cos_el * np.sin(self._az),
                                            self._sin_el))
+        self._directions32 = self.directions.astype(np.float32)
         pa = np.array([q.a for q in hall.panels], dtype=float).reshape(-1, 2)
         pb = np.array([q.b for q in hall.panels], dtype=float).reshape(-1, 2)
         self._pa, self._pe = pa, pb - pa
@@ -281,14 +282,9 @@ class LidarModel:
         lo = p.min_range_m * self._cos_el_ring  # the blanking range as a horizontal distance, per ring
         best = np.full((cols, p.rings), np.inf)
 
-        def rings_hit(ci: NDArray[np.intp], t: F64, bottom: F64, top: F64, prob: F64 | None) -> None:
-            """Candidates (column ci, horizontal distance t): which rings pass between bottom and top."""
-            z = oz[ci, None] + t[:, None] * tan[None, :]
-            ok = (z >= bottom[:, None]) & (z <= top[:, None]) & (t[:, None] > lo[None, :])
-            if prob is not None:
-                ok &= self._rng.random(ok.shape) < prob[:, None]
-            _min_into(best, ci, np.where(ok, t[:, None], np.inf))
-
+        # Vertical surfaces (panels, posts): candidates (column, horizontal distance t, bottom, top,
+        # hit probability), then one pass over the rings: ring j hits if bottom <= oz + t tan_j <= top.
+        cand: list[tuple[NDArray[np.intp], F64, F64, F64, F64]] = []
         if len(self._pa):
             ex, ey = self._pe[:, 0], self._pe[:, 1]
             wx, wy = self._pa[:, 0] - ox, self._pa[:, 1] - oy  # (cols, P)
@@ -298,17 +294,28 @@ class LidarModel:
             s = (wx * hy - wy * hx) / den
             ci, k = np.nonzero((t > 0.0) & (s >= 0.0) & (s <= 1.0))
             sk = s[ci, k]
-            bottom = self._pbot[k, 0] + sk * (self._pbot[k, 1] - self._pbot[k, 0])
-            top = self._ptop[k, 0] + sk * (self._ptop[k, 1] - self._ptop[k, 0])
-            prob = self._pprob[k] if (self._pprob < 1.0).any() else None
-            rings_hit(ci, t[ci, k], bottom, top, prob)
+            cand.append((ci, t[ci, k], self._pbot[k, 0] + sk * (self._pbot[k, 1] - self._pbot[k, 0]),
+                         self._ptop[k, 0] + sk * (self._ptop[k, 1] - self._ptop[k, 0]), self._pprob[k]))
         if len(self._cc):
             fx, fy = ox - self._cc[:, 0], oy - self._cc[:, 1]
             b = fx * hx + fy * hy
             disc = b * b - (fx * fx + fy * fy - self._cr * self._cr)
             t = -b - np.sqrt(np.maximum(disc, 0.0))
             ci, k = np.nonzero((disc >= 0.0) & (t > 0.0))
-            rings_hit(ci, t[ci, k], self._cz[k, 0], self._cz[k, 1], None)
+            cand.append((ci, t[ci, k], self._cz[k, 0], self._cz[k, 1], np.ones(len(k))))
+        if cand:
+            ci, t, bottom, top, prob = (np.concatenate(parts) for parts in zip(*cand, strict=True))
+            order = np.argsort(ci, kind="stable")
+            ci, t, bottom, top, prob = ci[order], t[order], bottom[order], top[order], prob[order]
+            zo = oz[ci]
+            inv = 1.0 / t
+            # the ring's slope must lie between the surface's bottom and top as seen from the sensor
+            lo_tan, hi_tan = ((bottom - zo) * inv)[:, None], ((top - zo) * inv)[:, None]
+            ok = (tan[None, :] >= lo_tan) & (tan[None, :] <= hi_tan) & (t[:, None] > lo[None, :])
+            porous = prob < 1.0
+            if porous.any():
+                ok[porous] &= self._rng.random((int(porous.sum()), p.rings)) < prob[porous, None]
+            _min_into(best, ci, np.where(ok, t[:, None], np.inf))
         if len(self._bmin):
             sx = np.where(np.abs(hx) < 1e-12, 1e-12, hx)
             sy = np.where(np.abs(hy) < 1e-12, 1e-12, hy)
@@ -347,10 +354,10 @@ class LidarModel:
         mx, my, mz = p.mount_xyz_m
         cyaw, syaw = np.cos(yaw), np.sin(yaw)
         origins = np.column_stack((cx + cyaw * mx - syaw * my, cy + syaw * mx + cyaw * my, np.full_like(f, mz)))
-        r = self.ranges(origins, yaw + p.mount_yaw_rad + self._col_az).reshape(-1)
+        r = self.ranges(origins, yaw + p.mount_yaw_rad + self._col_az).reshape(-1).astype(np.float32)
         hit = np.isfinite(r)
-        measured = r[hit] + self._rng.normal(0.0, p.range_noise_m, int(hit.sum()))
-        return (self.directions[hit] * measured[:, None]).astype(np.float32)
+        measured = r[hit] + np.float32(p.range_noise_m) * self._rng.standard_normal(int(hit.sum()), dtype=np.float32)
+        return self._directions32[hit] * measured[:, None]
 
 
 # ---------------------------------------------------------------------------------------------
