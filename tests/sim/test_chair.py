@@ -142,7 +142,7 @@ command = st.one_of(st.floats(min_value=-1e4, max_value=1e4), st.sampled_from([m
 def test_never_exceeds_its_limits(seed: int, plan: list[tuple[float, float, float]]) -> None:
     """Whatever it is commanded (any setpoint, NaN, infinite, any timing), the chair keeps its wheel
     speeds under the cap, its ground accelerations under the traction limits, and its twist bounded."""
-    params = ChairPlantParams(max_substep_s=0.002)
+    params = ChairPlantParams()  # as shipped: friction dips, watchdog, 2.5 ms internal step
     plant = ChairPlant(params, rng=np.random.default_rng(seed))
     cap = params.wheel_speed_cap_mps
     up, down = params.traction_limits_mps2()
@@ -152,7 +152,7 @@ def test_never_exceeds_its_limits(seed: int, plan: list[tuple[float, float, floa
         plant.command(left, right, t)
         end = t + dt
         while t < end - 1e-12:
-            h = min(0.002, end - t)
+            h = min(0.0025, end - t)
             u_before = list(plant.state.ground_mps)
             v_before = plant.state.v
             plant.advance(t + h)
