@@ -66,6 +66,9 @@ def load_box_layout(path: Path | str) -> BoxLayout:
     return BoxLayout(size, corners)
 
 
+_SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
+
+
 def make_tag_detector() -> Any:
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
@@ -79,7 +82,14 @@ def detect_tags(detector: Any, image: Image) -> dict[int, F64]:
     if ids is None:
         return out
     for c, i in zip(corners, ids.reshape(-1), strict=True):
-        out[int(i)] = np.asarray(c, dtype=float).reshape(4, 2)
+        pts: Any = np.asarray(c, dtype=np.float32).reshape(-1, 1, 2)
+        # CORNER_REFINE_APRILTAG leaves corners ~0.5 px off OpenCV's pixel-centre convention (measured
+        # on rendered tags against their true projection); a gradient-based refinement in a window
+        # a little smaller than a bit cell removes that bias and halves the scatter.
+        side = float(np.linalg.norm(pts[1, 0] - pts[0, 0]))
+        win = int(np.clip(side / 10.0, 2, 5))
+        pts = cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), _SUBPIX)
+        out[int(i)] = pts.reshape(4, 2).astype(float)
     return out
 
 

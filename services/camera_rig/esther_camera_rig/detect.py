@@ -101,6 +101,7 @@ class EyeDetector:
                                                        detectShadows=False)
         self.open_kernel = np.ones((s.open_kernel_px, s.open_kernel_px), np.uint8)
         self.dilate_kernel = np.ones((s.dilate_kernel_px, s.dilate_kernel_px), np.uint8)
+        self.grow_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         self.lo = np.array(s.hsv_low, np.uint8)
         self.hi = np.array(s.hsv_high, np.uint8)
         self.rlo = np.array(s.refine_hsv_low, np.uint8)
@@ -146,18 +147,19 @@ class EyeDetector:
         roi = self.rect.rectify_roi(self.eye, raw, (x0, y0, x1, y1))
         hsv = cv2.cvtColor(roi, cv2.COLOR_BGR2HSV)
         core = cv2.inRange(hsv, self.lo, self.hi)
-        loose = cv2.inRange(hsv, self.rlo, self.rhi)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(loose, connectivity=8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
         if n <= 1:
             return None
-        # The loose component holding the most core pixels is the ball (grown to its shaded limb).
-        counts = np.bincount(labels[core > 0], minlength=n)
-        counts[0] = 0
-        k = int(np.argmax(counts))
-        if counts[k] == 0 or stats[k, cv2.CC_STAT_AREA] < self.s.min_refined_area_px:
-            return None
-        m = cv2.moments((labels == k).astype(np.uint8), binaryImage=True)
-        if m["m00"] <= 0:
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        ball = (labels == k).astype(np.uint8)
+        # Grow the core by the looser thresholds, but only within a few pixels of it: the shaded
+        # limb counts, an orange-ish background next to the ball does not.
+        loose = cv2.inRange(hsv, self.rlo, self.rhi)
+        near = cv2.dilate(ball, self.grow_kernel)
+        grown = cv2.bitwise_and(loose, loose, mask=near)
+        grown = cv2.bitwise_or(grown, ball * 255)
+        m = cv2.moments(grown, binaryImage=True)
+        if m["m00"] < self.s.min_refined_area_px:
             return None
         cx, cy = m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0
         return Blob(cx, cy, math.sqrt(m["m00"] / math.pi), m["m00"])

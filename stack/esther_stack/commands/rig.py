@@ -113,6 +113,8 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
     resolution: ResOpt = "FHD",
     out: Annotated[Path | None, typer.Option("--out", help="extrinsics file (default: beside the config)")] = None,
     seed: Annotated[int, typer.Option(help="renderer noise seed (--sim)")] = 0,
+    turn_box: Annotated[bool, typer.Option(
+        "--turn-box/--layout-box", help="(--sim) turn the box on its spot to show the rig an edge (two faces)")] = True,
 ) -> None:
     """Find the AprilTag box over N frames, solve the left camera's pose, write the extrinsics file."""
     import numpy as np
@@ -133,7 +135,21 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
             conf = _ensure_sim_rig_config(cfg_path, srig, layout, resolution)
             box = box or _sim_box_file(layout)
             truth = srig.pose
-            renderer = render.StereoRenderer(srig, resolution, seed=seed, scene=render.scene_with_box())
+            placed = render.load_layout_box(layout) or render.default_box()
+            if turn_box:
+                # One face seen from 10 m leaves its tilt (and so the rig's position) undetermined to
+                # ~0.5 deg / 10 cm; two faces at 45 deg pin it. The operator turns the box on its marks.
+                import numpy as np
+
+                from esther_shared.geometry import Pose, rot_z
+                from esther_sim.render_box import CalibrationBox, write_box_layout
+
+                d = srig.pose.t - placed.pose.t
+                yaw = math.atan2(d[1], d[0]) - math.pi / 4
+                placed = CalibrationBox(Pose(rot_z(yaw), np.asarray(placed.pose.t)), placed.box_size_m,
+                                        placed.tag_size_m, placed.tag_gap_m)
+                box = write_box_layout(cfg_path.parent / f"{rig}.box.yaml", placed)
+            renderer = render.StereoRenderer(srig, resolution, seed=seed, scene=render.scene_with_box(placed))
             lefts = []
             for k in range(frames):
                 img = renderer.render(k / 30.0)
@@ -183,17 +199,19 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
         typer.echo(f"{name:>22}: {v:.4f}" if isinstance(v, float) else f"{name:>22}: {v}")
 
 
-def sim_rail(rig: Any, *, near_m: float = 2.8, far_m: float = 11.5, speed_mps: float = 1.5,
-             lateral_m: float = 0.25, t0: float = 1.0) -> Any:
-    """A rail along the rig's optical axis (offset sideways), the ball rolled along it at constant speed."""
+def sim_rail(rig: Any, *, near_m: float = 2.8, far_m: float = 11.5, speed_mps: float = 2.0,
+             sweep_m: float = 1.0, t0: float = 1.0) -> Any:
+    """A rail out along the rig's optical axis, sweeping sideways from -sweep_m to +sweep_m, the ball
+    rolled along it at constant speed (the sideways part keeps it moving in the image: a ball that
+    only recedes along the axis would melt into the background model)."""
     import numpy as np
 
     from esther_camera_rig.calibrate import RailLine
 
     R, c = rig.pose.R, rig.pose.t
     axis, side = R[:, 2], R[:, 0]
-    a = c + near_m * axis + lateral_m * side
-    b = c + far_m * axis + lateral_m * side
+    a = c + near_m * axis - sweep_m * side
+    b = c + far_m * axis + sweep_m * side
     length = float(np.linalg.norm(b - a))
     return RailLine(a, b, np.array([[t0, 0.0], [t0 + length / speed_mps, length]]))
 
@@ -343,3 +361,317 @@ def detect(
     except CameraError as exc:
         raise fail(str(exc)) from None
     typer.echo(json.dumps({"frames": frames, "detections": found, "out": str(out)}))
+
+
+# ---------------------------------------------------------------------------------------------
+# esther bench vision
+
+from esther_stack.cli import bench_app  # noqa: E402 - the bench sits with the rig's other commands
+
+# The paper's rail figure (REFERENCE.md): true depth -> measured band (min, max), m.
+PAPER_DEPTH_BANDS = {3.05: (2.94, 3.05), 5.05: (5.01, 5.18), 8.05: (7.96, 8.90), 10.55: (10.50, 11.72)}
+
+
+def ballistic_flight(p0: Any, v0: Any, t0: float) -> Any:
+    """A ball launched at t0 from p0 with v0: gravity and bounces (COR 0.75, 0.6 of the along-court speed kept)."""
+    import numpy as np
+
+    from esther_shared.court import BALL_RADIUS_M, GRAVITY_MPS2
+
+    dt = 0.0005
+    ts, ps = [t0], [np.asarray(p0, float)]
+    p, v = np.asarray(p0, float).copy(), np.asarray(v0, float).copy()
+    t = t0
+    while t < t0 + 2.0:
+        v = v + np.array([0.0, 0.0, -GRAVITY_MPS2]) * dt
+        p = p + v * dt
+        if p[2] < BALL_RADIUS_M and v[2] < 0:
+            p[2] = BALL_RADIUS_M
+            v = np.array([0.6 * v[0], 0.6 * v[1], -0.75 * v[2]])
+        t += dt
+        ts.append(t)
+        ps.append(p.copy())
+    T, P = np.array(ts), np.array(ps)
+
+    def at(tq: float) -> tuple[Any, bool]:
+        if tq < T[0] or tq > T[-1]:
+            return np.zeros(3), False
+        return np.array([np.interp(tq, T, P[:, k]) for k in range(3)]), True
+
+    return at
+
+
+def _flights(rig: Any, rng: Any, n: int, t_first: float) -> list[tuple[float, float, Any]]:
+    """Ball flights across the rig's view, 2.5-9 m away (balls of ~8-28 px at FHD): (t0, t1, ball_at)."""
+    import numpy as np
+
+    from esther_shared.court import GRAVITY_MPS2
+
+    def point(depth: float) -> Any:
+        x, y = rng.uniform(-0.5, 0.5) * depth * 0.9, rng.uniform(-0.25, 0.25) * depth * 0.9
+        p = rig.pose.apply(np.array([x, y, depth]))
+        p[2] = max(p[2], 0.3)
+        return p
+
+    out = []
+    t = t_first
+    for _ in range(n):
+        a, b = point(rng.uniform(2.5, 9.0)), point(rng.uniform(2.5, 9.0))
+        T = rng.uniform(0.5, 1.0)
+        v0 = (b - a - 0.5 * np.array([0.0, 0.0, -GRAVITY_MPS2]) * T * T) / T
+        out.append((t, t + T, ballistic_flight(a, v0, t)))
+        t += T + 0.3
+    return out
+
+
+def _combined(flights: list[tuple[float, float, Any]]) -> Any:
+    import numpy as np
+
+    def at(t: float) -> tuple[Any, bool]:
+        for t0, t1, f in flights:
+            if t0 <= t <= t1:
+                return f(t)
+        return np.zeros(3), False
+
+    return at
+
+
+def _rectified_px(rect: Any, calib: Any, eye: str, px: Any) -> Any:
+    import cv2
+    import numpy as np
+
+    e = calib.left if eye == "left" else calib.right
+    R = rect.R1 if eye == "left" else _rect_r2(rect, calib)
+    P = rect.P1 if eye == "left" else rect.P2
+    return cv2.undistortPoints(np.asarray(px, float).reshape(1, 1, 2), e.K, e.dist, R=R, P=P).reshape(2)
+
+
+def _rect_r2(rect: Any, calib: Any) -> Any:
+    import cv2
+
+    if not hasattr(rect, "_R2"):
+        _, R2, *_ = cv2.stereoRectify(calib.left.K, calib.left.dist, calib.right.K, calib.right.dist, calib.size,
+                                      calib.R, calib.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0.0)
+        rect._R2 = R2
+    return rect._R2
+
+
+def _sim_detector(srig: Any, resolution: str, workdir: Path) -> Any:
+    from esther_camera_rig.detect import StereoDetector
+    from esther_camera_rig.zedcalib import Rectification, read_zed_conf
+    from esther_sim.zedconf import write_zed_conf
+
+    conf = write_zed_conf(srig, workdir / f"SN{srig.serial}.conf")
+    calib = read_zed_conf(conf, resolution)
+    return StereoDetector(Rectification.build(calib), srig.pose), calib
+
+
+def _sequence_run(srig: Any, resolution: str, workdir: Path, n_flights: int, exposure_s: float | None, *,
+                  seed: int) -> dict[str, Any]:
+    """Flights across the rig's view: per-stage cost, recall (>= 10 px balls seen by both eyes), centroid error."""
+    import time
+
+    import numpy as np
+
+    from esther_sim import render
+
+    det, calib = _sim_detector(srig, resolution, workdir)
+    renderer = render.StereoRenderer(srig, resolution, seed=seed)
+    rng = np.random.default_rng(seed)
+    warm = 1.0
+    flights = _flights(srig, rng, n_flights, warm)
+    ball_at = _combined(flights)
+    fps = 30.0
+    n = int((flights[-1][1] + 0.2) * fps)
+    stages: dict[str, list[float]] = {"rectify_ms": [], "detect_ms": [], "stereo_ms": [], "total_ms": [], "cpu_ms": []}
+    visible = found = visible_small = found_small = 0
+    px_err: list[float] = []
+    for k in range(n):
+        t = k / fps
+        frame = renderer.render(t, ball_at, exposure_s)
+        w = frame.shape[1] // 2
+        c0 = time.process_time()
+        res = det.process(frame[:, :w], frame[:, w:], t)
+        cpu = (time.process_time() - c0) * 1e3
+        for key in ("rectify_ms", "detect_ms", "stereo_ms", "total_ms"):
+            stages[key].append(getattr(res, key))
+        stages["cpu_ms"].append(cpu)
+        p, vis = ball_at(t)
+        if not vis:
+            continue
+        proj = renderer.project_ball(p)
+        if proj is None or not (renderer.in_image(proj.left_px, 3) and renderer.in_image(proj.right_px, 3)):
+            continue
+        big = 2.0 * proj.radius_px >= 10.0
+        visible += big
+        visible_small += not big
+        if res.fix is not None and np.linalg.norm(res.fix.position - p) < 0.5 + 0.1 * res.fix.depth:
+            found += big
+            found_small += not big
+            tl = _rectified_px(det.rect, calib, "left", proj.left_px)
+            tr = _rectified_px(det.rect, calib, "right", proj.right_px)
+            px_err += [res.fix.left.x - tl[0], res.fix.left.y - tl[1], res.fix.right.x - tr[0], res.fix.right.y - tr[1]]
+    out: dict[str, Any] = {k: float(np.mean(v)) for k, v in stages.items()}
+    out["pairs_per_s"] = 1000.0 / out["total_ms"]
+    out["pairs_per_s_cpu"] = 1000.0 / out["cpu_ms"]
+    out["frames"] = n
+    out["visible_ge10px"] = visible
+    out["recall_ge10px"] = found / visible if visible else None
+    out["visible_lt10px"] = visible_small
+    out["recall_lt10px"] = found_small / visible_small if visible_small else None
+    out["centroid_rms_px"] = float(np.sqrt(np.mean(np.square(px_err)))) if px_err else None
+    return out
+
+
+def _depth_run(srig: Any, resolution: str, workdir: Path, seed: int, png: Path | None) -> dict[str, Any]:
+    """The paper's rail: measured against true depth along the optical axis, 3-11 m, and 3D error by distance."""
+    import numpy as np
+
+    from esther_sim import render
+
+    det, _ = _sim_detector(srig, resolution, workdir)
+    renderer = render.StereoRenderer(srig, resolution, seed=seed)
+    rail = sim_rail(srig, near_m=2.8, far_m=11.6, speed_mps=1.5)
+    true_p, meas_p, _ = rail_run(det, renderer, rail, 30.0, srig.exposure_ms / 1000.0)
+    inv = det.rect_pose.inverse()
+    D_true = inv.apply(true_p)[:, 2]
+    D_meas = inv.apply(meas_p)[:, 2]
+    err3 = np.linalg.norm(meas_p - true_p, axis=1)
+    bins = []
+    for centre in (3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0):
+        m = np.abs(D_true - centre) <= 0.5
+        if m.sum() >= 3:
+            bins.append({"depth_m": centre, "n": int(m.sum()), "err3d_rms_m": float(np.sqrt(np.mean(err3[m] ** 2))),
+                         "err3d_p95_m": float(np.percentile(err3[m], 95)),
+                         "depth_bias_m": float(np.mean(D_meas[m] - D_true[m]))})
+    at8 = next((b for b in bins if b["depth_m"] == 8.0), None)
+    paper_band_8 = PAPER_DEPTH_BANDS[8.05][1] - PAPER_DEPTH_BANDS[8.05][0]
+    if png is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5.5, 5))
+        ax.plot(D_true, D_meas, ".", ms=3, alpha=0.6, label=f"this rig ({resolution}, rendered rail)")
+        for d, (lo, hi) in PAPER_DEPTH_BANDS.items():
+            ax.errorbar([d], [(lo + hi) / 2], yerr=[[(hi - lo) / 2], [(hi - lo) / 2]], fmt="s", color="C3",
+                        capsize=4, label="ESTHER paper (range)" if d == 3.05 else None)
+        ax.plot([2.5, 12], [2.5, 12], "k--", lw=0.8, label="measured = true")
+        ax.set_xlabel("ground-truth depth (m)")
+        ax.set_ylabel("measured depth (m)")
+        ax.set_xlim(2.5, 12)
+        ax.set_ylim(2.5, 12)
+        ax.legend(loc="upper left")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(png, dpi=120)
+        plt.close(fig)
+    span = [float(D_true.min()), float(D_true.max())] if len(D_true) else None
+    return {"detections": len(D_true), "depth_range_m": span,
+            "bins": bins, "err3d_at_8m_p95_m": at8["err3d_p95_m"] if at8 else None,
+            "err3d_at_8m_rms_m": at8["err3d_rms_m"] if at8 else None,
+            "paper_band_at_8m_m": paper_band_8, "goal_err3d_at_8m_m": paper_band_8 / 2.0,
+            "png": str(png) if png is not None else None}
+
+
+def _false_run(srig: Any, resolution: str, workdir: Path, minutes: float, seed: int) -> dict[str, Any]:
+    """Ball-free footage with a person walking and an orange object: every fix is a false detection."""
+    import numpy as np
+
+    from esther_camera_rig.sim_camera import person_walking
+    from esther_sim import render
+
+    det, _ = _sim_detector(srig, resolution, workdir)
+    renderer = render.StereoRenderer(srig, resolution, seed=seed)
+    person = render.Person(person_walking)
+    orange = render.OrangeObject((6.0, 3.5))
+    fps = 30.0
+    n = int(minutes * 60 * fps)
+    false = 0
+    person_px = orange_px = 0
+    for k in range(n):
+        t = k / fps
+        frame = renderer.render(t, None, None, (person, orange))
+        w = frame.shape[1] // 2
+        res = det.process(frame[:, :w], frame[:, w:], t)
+        false += res.fix is not None
+        if k == 0:
+            ref = renderer.render(t, None, None, ())
+            diff = np.any(frame.astype(int) - ref.astype(int) > 40, axis=2)[:, :w]
+            person_px = int(diff.sum())
+    # Whether the distractors show: the orange object alone against the empty scene.
+    a = renderer.render(0.0, None, None, (orange,))
+    b = renderer.render(0.0, None, None, ())
+    orange_px = int(np.any(np.abs(a.astype(int) - b.astype(int)) > 40, axis=2)[:, : a.shape[1] // 2].sum())
+    return {"resolution": resolution, "minutes": minutes, "frames": n, "false_detections": false,
+            "distractor_pixels_first_frame": person_px, "orange_object_pixels": orange_px}
+
+
+@bench_app.command("vision")
+def bench_vision(  # noqa: PLR0917 - typer options
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the figures here")] = None,
+    png: Annotated[Path, typer.Option("--png", help="measured-versus-true depth figure")] = Path(
+        "reports/vision_depth.png"),
+    rig: Annotated[str, typer.Option("--rig", help="simulated rig")] = "rig1",
+    layout: LayoutOpt = "court",
+    flights: Annotated[int, typer.Option("--flights", min=1, help="ball flights per resolution")] = 12,
+    false_minutes: Annotated[float, typer.Option("--false-minutes", min=0.0, help="ball-free footage")] = 5.0,
+    false_resolution: Annotated[str, typer.Option("--false-resolution", help="its resolution")] = "VGA",
+    seed: int = 0,
+) -> None:
+    """Per resolution: ms per stereo pair by stage and pairs/s on one core; on rendered sequences with
+    truth: centroid error, 3D error against distance (PNG), recall, false detections."""
+    import tempfile
+
+    import cv2
+
+    cv2.setNumThreads(1)  # one core, as on a rig's share of a Jetson
+    srig = _sim_rig(layout, rig)
+    result: dict[str, Any] = {"benchmark": "vision", "rig": rig, "layout": layout,
+                              "conditions": "rendered frames (esther_sim.render), one core (cv2.setNumThreads(1)), "
+                                            "the rig's true pose as extrinsics; timings exclude rendering"}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        per_res: dict[str, Any] = {}
+        for res in ("FHD", "HD", "VGA"):
+            typer.echo(f"[{res}] flights with the rig's exposure ...", err=True)
+            blurred = _sequence_run(srig, res, work, flights, None, seed=seed)
+            typer.echo(f"[{res}] unblurred (zero exposure) ...", err=True)
+            sharp = _sequence_run(srig, res, work, max(1, flights // 2), 0.0, seed=seed + 1)
+            per_res[res] = {**{k: blurred[k] for k in ("rectify_ms", "detect_ms", "stereo_ms", "total_ms", "cpu_ms",
+                                                       "pairs_per_s", "pairs_per_s_cpu", "frames")},
+                            "recall_ge10px": blurred["recall_ge10px"], "visible_ge10px": blurred["visible_ge10px"],
+                            "recall_lt10px": blurred["recall_lt10px"], "visible_lt10px": blurred["visible_lt10px"],
+                            "centroid_rms_px_blurred": blurred["centroid_rms_px"],
+                            "centroid_rms_px_unblurred": sharp["centroid_rms_px"],
+                            "recall_ge10px_unblurred": sharp["recall_ge10px"]}
+        result["per_resolution"] = per_res
+        typer.echo("[FHD] rail 3-11 m ...", err=True)
+        result["depth"] = _depth_run(srig, "FHD", work, seed, png)
+        if false_minutes > 0:
+            typer.echo(f"[{false_resolution}] {false_minutes} min of ball-free footage ...", err=True)
+            result["false"] = _false_run(srig, false_resolution, work, false_minutes, seed)
+    result["goals"] = {"pairs_per_s_FHD": 30, "pairs_per_s_HD": 60, "centroid_rms_px_unblurred": 0.5,
+                       "err3d_at_8m_m": result["depth"]["goal_err3d_at_8m_m"], "recall_ge10px": 0.99,
+                       "false_detections": 0}
+    for res, r in per_res.items():
+        typer.echo(f"{res:>4}: rectify {r['rectify_ms']:.2f} ms, detect {r['detect_ms']:.2f} ms, stereo "
+                   f"{r['stereo_ms']:.2f} ms, total {r['total_ms']:.2f} ms -> {r['pairs_per_s']:.0f} pairs/s "
+                   f"(cpu {r['pairs_per_s_cpu']:.0f}); recall >=10px {r['recall_ge10px']}, "
+                   f"centroid rms {r['centroid_rms_px_unblurred']} px unblurred / "
+                   f"{r['centroid_rms_px_blurred']} blurred")
+    d = result["depth"]
+    typer.echo(f"depth: {d['detections']} fixes, 3D error at 8 m p95 {d['err3d_at_8m_p95_m']} m "
+               f"(goal <= {d['goal_err3d_at_8m_m']:.2f}); figure {d['png']}")
+    for b in d["bins"]:
+        typer.echo(f"  {b['depth_m']:5.1f} m: n {b['n']:4d}, 3D rms {b['err3d_rms_m']:.3f} m, "
+                   f"p95 {b['err3d_p95_m']:.3f} m, depth bias {b['depth_bias_m']:+.3f} m")
+    if "false" in result:
+        f = result["false"]
+        typer.echo(f"false detections: {f['false_detections']} in {f['minutes']} min at {f['resolution']} "
+                   f"({f['frames']} frames)")
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(result, indent=2))
