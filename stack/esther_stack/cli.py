@@ -30,10 +30,15 @@ def fail(msg: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _installed_services() -> list[str]:
+    from esther_shared.runtime import services
+
+    return sorted(services())
+
+
 @app.command(context_settings={"allow_extra_args": False})
 def service(
-    name: Annotated[str, typer.Argument(help="service to run: " + ", ".join(sorted(__import__(
-        "esther_shared.runtime", fromlist=["services"]).services())))],
+    name: Annotated[str, typer.Argument(help="service to run: " + ", ".join(sorted(_installed_services())))],
     config: Annotated[Path | None, typer.Option("--config", "-c", help="settings file (YAML or JSON)")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="override a setting: KEY=VALUE (repeatable)")] = None,
 ) -> None:

@@ -29,6 +29,8 @@ T = TypeVar("T", bound=BaseModel)
 Q = TypeVar("Q", bound=BaseModel)
 R = TypeVar("R", bound=BaseModel)
 
+Payload = bytes | BaseModel  # bytes on the wire; the message itself on an in-memory network
+
 DEFAULT_QUEUE = 1024  # per subscription; beyond it the oldest is dropped and counted
 _LOG_EVERY_S = 5.0  # rejected payloads are logged at most once per key per this interval
 
@@ -171,12 +173,12 @@ class Inbox(Generic[T]):
         self.topic = topic
         self.callback = callback
         self.scheduler = scheduler
-        self._q: deque[tuple[str, bytes, float]] = deque(maxlen=maxlen)
+        self._q: deque[tuple[str, bytes | BaseModel, float]] = deque(maxlen=maxlen)
         self._lock = threading.Lock()
         self._posted = False
         self.closed = False
 
-    def offer(self, key: str, payload: bytes) -> None:
+    def offer(self, key: str, payload: bytes | BaseModel) -> None:
         """Called on the transport's thread: must stay tiny."""
         if self.closed:
             return
@@ -214,11 +216,15 @@ class Publisher(Generic[T]):
         self.bus = bus
         self.topic = topic
         self._send = bus._sender(topic.key)
+        self._send_obj = bus._object_sender(topic.key)
 
     def put(self, msg: T) -> None:
         if not isinstance(msg, self.topic.model):
             raise TypeError(f"{self.topic.key} carries {self.topic.model.__name__}, not {type(msg).__name__}")
-        self._send(encode(msg))
+        if self._send_obj is not None:
+            self._send_obj(msg)
+        else:
+            self._send(encode(msg))
         self.bus.stats.sent(self.topic.key)
 
 
@@ -234,8 +240,12 @@ class Bus(ABC):
     @abstractmethod
     def _sender(self, key: str) -> Callable[[bytes], None]: ...
 
+    def _object_sender(self, key: str) -> Callable[[BaseModel], None] | None:
+        """A transport that can hand over the (immutable) message object itself, or None."""
+        return None
+
     @abstractmethod
-    def _declare_subscriber(self, key_expr: str, on_payload: Callable[[str, bytes], None]) -> Subscription: ...
+    def _declare_subscriber(self, key_expr: str, on_payload: Callable[[str, Payload], None]) -> Subscription: ...
 
     @abstractmethod
     def serve(self, service: Service[Q, R], handler: Callable[[Q], R]) -> Subscription:
@@ -291,17 +301,25 @@ class Bus(ABC):
 
     def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Subscription:
         """Payloads as bytes, on the transport's thread: for recorders and relays only (keep it tiny)."""
-        return self._declare_subscriber(key_expr, callback)
+        return self._declare_subscriber(key_expr, lambda k, p: callback(k, p if isinstance(p, bytes) else encode(p)))
 
     def deliver(
-        self, topic: Topic[T], key: str, payload: bytes, arrival: float, callback: Callable[[T, str], None]
+        self, topic: Topic[T], key: str, payload: bytes | BaseModel, arrival: float,
+        callback: Callable[[T, str], None],
     ) -> None:
         """Validate and hand one payload to a callback (on the node's scheduler)."""
-        try:
-            msg = decode(topic.model, payload)
-        except MessageError as err:
-            self.stats.rejected(key, err)
-            return
+        if isinstance(payload, BaseModel):  # handed over in memory: validated when it was built
+            if not isinstance(payload, topic.model):
+                self.stats.rejected(key, MessageError(topic.model.__name__, "<message>",
+                                                      f"got a {type(payload).__name__}"))
+                return
+            msg = payload
+        else:
+            try:
+                msg = decode(topic.model, payload)
+            except MessageError as err:
+                self.stats.rejected(key, err)
+                return
         stamp = getattr(msg, "stamp", None)
         self.stats.received(key, (arrival - stamp) if isinstance(stamp, float) else None)
         try:

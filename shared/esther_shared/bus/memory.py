@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel
 
-from esther_shared.bus.core import Bus, Subscription, Token, key_matches
+from esther_shared.bus.core import Bus, Payload, Subscription, Token, key_matches
 from esther_shared.clock import Clock
 from esther_shared.keys import Service
 from esther_shared.scheduler import Scheduler
@@ -29,13 +29,17 @@ LinkModel = Callable[[str, str], float | None]
 class _Sub:
     key_expr: str
     bus: MemoryBus
-    on_payload: Callable[[str, bytes], None]
+    on_payload: Callable[[str, Payload], None]
     closed: bool = False
 
 
 class MemoryNetwork:
-    def __init__(self, link: LinkModel | None = None) -> None:
+    """``serialize=False`` hands the immutable message objects over instead of JSON bytes: the
+    same behaviour at a fraction of the cost, for long benchmarks (raw payloads still go as bytes)."""
+
+    def __init__(self, link: LinkModel | None = None, serialize: bool = True) -> None:
         self.link = link
+        self.serialize = serialize
         self._subs: list[_Sub] = []
         self._servers: list[tuple[str, MemoryBus, Callable[[str, bytes], bytes | None]]] = []
         self._tokens: dict[str, int] = {}
@@ -46,9 +50,9 @@ class MemoryNetwork:
     def bus(self, name: str, scheduler: Scheduler, clock: Clock | None = None) -> MemoryBus:
         return MemoryBus(self, name, scheduler, clock)
 
-    def send(self, sender: MemoryBus, key: str, payload: bytes) -> None:
+    def send(self, sender: MemoryBus, key: str, payload: bytes | BaseModel) -> None:
         if self.on_publish is not None:
-            self.on_publish(sender.name, key, payload)
+            self.on_publish(sender.name, key, payload if isinstance(payload, bytes) else encode(payload))
         for sub in list(self._subs):
             if sub.closed or not key_matches(sub.key_expr, key):
                 continue
@@ -57,7 +61,7 @@ class MemoryNetwork:
                 continue
             on_payload = sub.on_payload
 
-            def arrive(sub: _Sub = sub, on_payload: Callable[[str, bytes], None] = on_payload) -> None:
+            def arrive(sub: _Sub = sub, on_payload: Callable[[str, Payload], None] = on_payload) -> None:
                 if not sub.closed:
                     on_payload(key, payload)
 
@@ -93,10 +97,15 @@ class MemoryBus(Bus):
     def _sender(self, key: str) -> Callable[[bytes], None]:
         return lambda payload: self.net.send(self, key, payload)
 
+    def _object_sender(self, key: str) -> Callable[[BaseModel], None] | None:
+        if self.net.serialize:
+            return None
+        return lambda msg: self.net.send(self, key, msg)
+
     def publish_raw(self, key: str, payload: bytes) -> None:
         self.net.send(self, key, bytes(payload))
 
-    def _declare_subscriber(self, key_expr: str, on_payload: Callable[[str, bytes], None]) -> Subscription:
+    def _declare_subscriber(self, key_expr: str, on_payload: Callable[[str, Payload], None]) -> Subscription:
         sub = _Sub(key_expr, self, on_payload)
         self.net._subs.append(sub)
 

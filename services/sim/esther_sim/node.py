@@ -1,0 +1,59 @@
+"""The simulated world as a service: physics on a fine step, truth on simulation-only keys, and the
+drivers' hardware links (ODrive motor setpoints, WAM joint setpoints) consumed as on a court."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from pydantic import Field
+
+from esther_shared import schemas as s
+from esther_shared.bus.core import Publisher
+from esther_shared.node import Node, ServiceSettings
+from esther_sim.feeder import load_scenario
+from esther_sim.world import Phase, World, WorldConfig
+
+
+class WorldSettings(ServiceSettings):
+    scenario: str = Field(default="court-8m", description="scenario name (court-8m, ...) or a YAML file path")
+    trials: int = Field(default=15, ge=0, description="balls to feed (0: for ever); the paper ran 15")
+    # 500 Hz: the WAM controller's rate; the ball, chair and contact are exact inside each tick.
+    tick_rate_hz: float = Field(default=500.0, gt=10.0, le=5000.0)
+    first_launch_s: float = Field(default=5.0, ge=0.0, description="time for every service to come up")
+    gap_s: float = Field(default=4.0, ge=0.5, description="from an outcome to the next launch")
+    truth_rate_hz: float = Field(default=250.0, gt=0.0, le=2000.0, description="rigs interpolate the ball from it")
+    with_lidar: bool = Field(default=True, description="LiDAR scans cost ~ms each; off for fast benchmarks")
+
+
+class WorldNode(Node):
+    service: ClassVar[str] = "sim"
+    settings_model = WorldSettings
+
+    def start(self) -> None:
+        st: WorldSettings = self.settings  # type: ignore[assignment]
+        k = self.ctx.keys
+        scenario = load_scenario(st.scenario)
+        cfg = WorldConfig(trials=st.trials, first_launch_s=st.first_launch_s, gap_s=st.gap_s,
+                          truth_rate_hz=st.truth_rate_hz, with_lidar=st.with_lidar)
+        self.world = World(scenario, self.ctx.rng, cfg, t0=self.ctx.clock.now())
+        self.pubs: dict[str, Publisher[s.Message]] = {
+            name: self.ctx.bus.publisher(getattr(k, name))
+            for name in ("sim_chair_encoders", "sim_chair_imu", "sim_lidar", "sim_arm_feedback", "sim_truth",
+                         "trial_events")
+        }
+        self.ctx.bus.subscribe(k.sim_chair_motor, lambda m, key: self.world.on_chair_motor(m))
+        self.ctx.bus.subscribe(k.sim_arm_setpoint, lambda m, key: self.world.on_arm_setpoint(m))
+        self.ctx.scheduler.call_every(1.0 / st.tick_rate_hz, self.tick)
+
+    def tick(self) -> None:
+        for name, msg in self.world.advance(self.ctx.clock.now()).messages:
+            self.pubs[name].put(msg)
+
+    @property
+    def done(self) -> bool:
+        return self.world.phase == Phase.DONE
+
+    def health(self) -> s.Health:
+        h = super().health()
+        w = self.world
+        return h.model_copy(update={"summary": f"{w.phase.value}: {w.trials_done} trials done, {w.contacts} contacts"})

@@ -1,0 +1,262 @@
+"""The simulated world, as a pure core: time is passed in, messages come out.
+
+It owns everything that is hardware or physics on a court: the fed balls and their flights, the
+wheelchair with its encoders, IMU and LiDAR, the WAM under its joint controllers, the racket's
+contact with the ball, and the referee. It consumes exactly what the real drivers send to their
+hardware (motor setpoints for the ODrive, joint setpoints for the WAM) and produces what real
+sensors would, plus ground truth and trial events on simulation-only keys.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from esther_shared import schemas as s
+from esther_shared import wam
+from esther_shared.geometry import rot_z
+from esther_sim.arm import ArmPlant
+from esther_sim.ball import BallFlight, FlightEvent, FlightEventKind
+from esther_sim.chair import ChairPlant
+from esther_sim.contact import RacketFace, collide
+from esther_sim.feeder import Feeder, Launch, Scenario, flight_for, plane_truth
+from esther_sim.referee import Referee, TrialRecord, trial_event
+from esther_sim.sensors import ChairWithSensors, load_map
+
+# The arm's posture before the first stroke: the FEG's start (REFERENCE.md, code) at mid height.
+Q_READY = (-1.115, 0.35, math.pi / 2, 0.9, -0.9, 0.0, 0.0)
+
+
+class Phase(enum.StrEnum):
+    WAITING = "waiting"  # before the next launch
+    FLIGHT = "flight"  # a fed ball is in the air (or its return is)
+    DONE = "done"  # every trial ran
+
+
+@dataclass
+class WorldConfig:
+    trials: int = 15  # 0: for ever
+    first_launch_s: float = 3.0  # after start: the services come up, the chair settles
+    gap_s: float = 4.0  # from a trial's outcome to the next launch (the arm goes back, the chair home)
+    truth_rate_hz: float = 250.0
+    arm_feedback_rate_hz: float = 500.0  # the WAM's controller rate
+    with_lidar: bool = True
+    # The chair faces +y at the baseline's centre mark: it drives along the baseline, the way balls
+    # spread, and its forehand contact at 1.36 m is then ~1.1 m to its -y side, where the feeder aims.
+    chair_home: tuple[float, float, float] = (0.0, 0.0, math.pi / 2)
+    q_ready: tuple[float, ...] = Q_READY
+    # The trial ends at the latest this long after launch (a ball rolling about).
+    trial_timeout_s: float = 8.0
+
+
+@dataclass
+class Outputs:
+    messages: list[tuple[str, s.Message]] = field(default_factory=list)  # (topic name, message)
+
+    def add(self, topic: str, msg: s.Message) -> None:
+        self.messages.append((topic, msg))
+
+
+def _v3(a: object) -> tuple[float, float, float]:
+    x = np.asarray(a, dtype=float).reshape(3)
+    return (float(x[0]), float(x[1]), float(x[2]))
+
+
+class World:
+    def __init__(self, scenario: Scenario, rng: np.random.Generator, config: WorldConfig | None = None,
+                 t0: float = 0.0) -> None:
+        self.scenario = scenario
+        self.config = cfg = config or WorldConfig()
+        self.t = t0
+        hx, hy, hyaw = cfg.chair_home
+        self.chair = ChairPlant(rng=np.random.default_rng(rng.integers(2**63)), x=hx, y=hy, yaw=hyaw, t=t0)
+        hall_map = load_map("indoor-court")  # the hall around the court; the lab scenarios use it too
+        self.sensors = ChairWithSensors(self.chair, np.random.default_rng(rng.integers(2**63)), hall=hall_map,
+                                        with_lidar=cfg.with_lidar)
+        self.arm = ArmPlant.at_rest(cfg.q_ready, t0)
+        self.feeder = Feeder(scenario, np.random.default_rng(rng.integers(2**63)))
+        self.referee = Referee(scenario)
+        self.phase = Phase.WAITING
+        self.next_launch_t = t0 + cfg.first_launch_s
+        self.flight: BallFlight | None = None
+        self.launch: Launch | None = None
+        self.trials_done = 0
+        self._truth_next = t0
+        self._arm_next = t0
+        self._face_prev: RacketFace | None = None
+        self._face: RacketFace | None = None
+        self._face_key: tuple[object, ...] = ()
+        self._chair_at_launch = (hx, hy)
+        self._contacted = False
+        self._moved_frozen: float | None = None
+        self.contacts = 0
+        self.records: list[TrialRecord] = []
+
+    # ------------------------------------------------------------------ inputs
+    def on_chair_motor(self, msg: s.ChairMotorCommand) -> None:
+        self.chair.command_msg(msg)
+
+    def on_arm_setpoint(self, msg: s.ArmSetpoint) -> None:
+        self.arm.set_reference(msg.stamp, msg.q, msg.qd, msg.qdd)
+
+    # ------------------------------------------------------------------ the racket
+    def racket_face(self) -> RacketFace:
+        """The racket face in the world now, with its velocity (arm and chair) and angular velocity.
+
+        Cached on the joint and chair state: between strokes neither moves and the forward
+        kinematics would dominate the world's cost.
+        """
+        st = self.chair.state
+        key = (self.arm.q.tobytes(), self.arm.qd.tobytes(), st.x, st.y, st.yaw, st.v, st.omega)
+        if key == self._face_key and self._face is not None:
+            return self._face
+        Ts = wam.frames(self.arm.q)
+        world = wam.chair_pose(st.x, st.y, st.yaw) @ wam.MOUNT
+        f = wam.face_from_tool(Ts[-1]).transformed(world)
+        J = wam.jacobian_from_frames(Ts)
+        v_arm = world.R @ (J[:3] @ self.arm.qd)
+        w_arm = world.R @ (J[3:] @ self.arm.qd)
+        r = f.centre - np.array([st.x, st.y, 0.0])
+        # chair twist: v along its heading, omega about z; omega x r written out
+        velocity = v_arm + np.array([st.v * math.cos(st.yaw) - st.omega * r[1],
+                                     st.v * math.sin(st.yaw) + st.omega * r[0], 0.0])
+        face = RacketFace(f.centre, f.normal, f.long_axis, velocity, w_arm + np.array([0.0, 0.0, st.omega]))
+        self._face, self._face_key = face, key
+        return face
+
+    def _arm_settled(self) -> bool:
+        """At rest on a still reference: nothing to integrate (the PD's tail is below 1 um)."""
+        a = self.arm
+        if a.ref_stamp is not None and (np.any(a.ref_qd) or np.any(a.ref_qdd)):
+            return False
+        return bool(np.all(np.abs(a.qd) < 1e-7) and np.all(np.abs(a.q - a.ref_q) < 1e-6) and np.all(np.abs(a.acc) < 1e-6))
+
+    # ------------------------------------------------------------------ time
+    def advance(self, t: float) -> Outputs:
+        """Move the world to ``t``; return what its sensors and referee published meanwhile."""
+        out = Outputs()
+        if t <= self.t:
+            return out
+        t_prev = self.t
+        # Sensors sample the chair at their own rates; the chair plant is stepped to each sample.
+        for m in self.sensors.advance(t):
+            name = {"EncoderSample": "sim_chair_encoders", "ImuSample": "sim_chair_imu",
+                    "LidarScan": "sim_lidar"}[type(m).__name__]
+            out.add(name, m)
+        if self._arm_settled():
+            self.arm.t = t
+        else:
+            self.arm.advance_to(t)
+        face = self.racket_face()
+        if self.phase == Phase.WAITING and t >= self.next_launch_t:
+            self._launch(self.next_launch_t, out)
+        if self.flight is not None:
+            self._ball(t_prev, t, face, out)
+        self._face_prev = face
+        self.t = t
+        while self._arm_next <= t:
+            out.add("sim_arm_feedback", s.ArmFeedback(stamp=t, q=_joints(self.arm.q), qd=_joints(self.arm.qd)))
+            self._arm_next += 1.0 / self.config.arm_feedback_rate_hz
+        while self._truth_next <= t:
+            out.add("sim_truth", self.truth(t, face))
+            self._truth_next += 1.0 / self.config.truth_rate_hz
+        return out
+
+    def _launch(self, t: float, out: Outputs) -> None:
+        self.launch = self.feeder.launch(t)
+        self.flight = flight_for(self.launch, self.scenario, watch=self.referee.watch_planes())
+        self.referee.start(self.launch, plane_truth(self.launch, self.scenario))
+        st = self.chair.state
+        self._chair_at_launch = (st.x, st.y)
+        self._moved_frozen = None
+        self._contacted = False
+        self.phase = Phase.FLIGHT
+        out.add("trial_events", s.TrialEvent(stamp=t, trial=self.launch.trial, kind=s.TrialEventKind.LAUNCH,
+                                             position=self.launch.position, velocity=self.launch.velocity,
+                                             spin=self.launch.spin))
+
+    def _ball(self, t_prev: float, t: float, face: RacketFace, out: Outputs) -> None:
+        flight, launch = self.flight, self.launch
+        assert flight is not None and launch is not None
+        t_from = max(t_prev, flight.t_start)
+        # Racket contact inside the step, by continuous collision detection against the moving face.
+        if (not self._contacted and self._face_prev is not None and flight.in_play and t > t_from):
+            b0 = flight.state(t_from)
+
+            def ball_at(tau: float) -> tuple[np.ndarray, np.ndarray]:
+                b = flight.state(tau)
+                return np.asarray(b.position), np.asarray(b.velocity)
+
+            c = collide(b0.position, b0.velocity, b0.spin, t_from, t, face=(self._face_prev, face), ball_at=ball_at)
+            if c is not None:
+                self._events(flight.advance(c.t), out)
+                flight.set_state(c.t, c.ball_position, c.velocity_out, c.spin_out)
+                self._contacted = True
+                self.contacts += 1
+                self.referee.on_contact(c.t, _v3(c.ball_position), _v3(c.velocity_out))
+                out.add("trial_events", s.TrialEvent(
+                    stamp=c.t, trial=launch.trial, kind=s.TrialEventKind.CONTACT, position=_v3(c.ball_position),
+                    velocity=_v3(c.velocity_out), spin=_v3(c.spin_out), chair_moved_m=self._freeze_moved(),
+                    detail=f"acor {c.acor:.2f} at ({c.along_m:+.3f}, {c.across_m:+.3f}) m"))
+        self._events(flight.advance(t), out)
+        if not self.referee.decided and t - launch.t > self.config.trial_timeout_s:
+            self.referee.record(t, self._moved())  # closes the trial: a miss, or a short return
+        if self.referee.decided:
+            rec = self.referee.record(t, self._moved())
+            ev = rec.outcome_event()
+            out.add("trial_events", ev.model_copy(update={"chair_moved_m": rec.chair_moved_m}))
+            self.records.append(rec)
+            self.flight = None
+            self.trials_done += 1
+            if self.config.trials and self.trials_done >= self.config.trials:
+                self.phase = Phase.DONE
+            else:
+                self.phase = Phase.WAITING
+                self.next_launch_t = t + self.config.gap_s
+
+    def _moved(self) -> float:
+        """How far the chair had to move: from its pose at launch to its pose at contact (or, for a
+        ball it never touched, where the ball crossed the hitting plane)."""
+        if self._moved_frozen is not None:
+            return self._moved_frozen
+        st = self.chair.state
+        return float(math.hypot(st.x - self._chair_at_launch[0], st.y - self._chair_at_launch[1]))
+
+    def _freeze_moved(self) -> float:
+        moved = self._moved()
+        self._moved_frozen = moved
+        return moved
+
+    def _events(self, events: list[FlightEvent], out: Outputs) -> None:
+        launch = self.launch
+        assert launch is not None
+        for e in events:
+            self.referee.on_event(e)
+            if e.kind == FlightEventKind.CROSS_X and not (
+                    e.plane_x == self.scenario.plane_x_m and e.velocity_in[0] < 0.0 and not self._contacted):
+                continue  # only the incoming ball's crossing of the hitting plane is a trial event
+            if e.kind == FlightEventKind.CROSS_X:
+                self._freeze_moved()
+            msg = trial_event(e, launch.trial)
+            if msg is not None:
+                out.add("trial_events", msg)
+
+    def truth(self, t: float, face: RacketFace) -> s.SimTruth:
+        st = self.chair.state
+        if self.flight is not None:
+            b = self.flight.state(t)
+            in_play, pos, vel, spin = b.in_play, b.position, b.velocity, b.spin
+        else:
+            in_play, pos, vel, spin = False, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        return s.SimTruth(stamp=t, ball_in_play=in_play, ball_position=_v3(pos), ball_velocity=_v3(vel),
+                          ball_spin=_v3(spin), base_x=st.x, base_y=st.y, base_yaw=st.yaw, base_v=st.v,
+                          base_omega=st.omega, arm_q=_joints(self.arm.q), racket_centre=_v3(face.centre),
+                          racket_normal=_v3(face.normal))
+
+
+def _joints(q: np.ndarray) -> tuple[float, float, float, float, float, float, float]:
+    a = [float(v) for v in q]
+    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6])
