@@ -44,7 +44,7 @@ def test_trials_run_and_events_are_in_order() -> None:
 
 
 def test_sensor_and_truth_rates() -> None:
-    w, msgs = run_world(1, until_s=4.0, stop_when_done=False)
+    _, msgs = run_world(1, until_s=4.0, stop_when_done=False)
     span = 4.0
     enc = [m for m in msgs if isinstance(m, s.EncoderSample)]
     imu = [m for m in msgs if isinstance(m, s.ImuSample)]

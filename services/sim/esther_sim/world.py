@@ -17,7 +17,6 @@ import numpy as np
 
 from esther_shared import schemas as s
 from esther_shared import wam
-from esther_shared.geometry import rot_z
 from esther_sim.arm import ArmPlant
 from esther_sim.ball import BallFlight, FlightEvent, FlightEventKind
 from esther_sim.chair import ChairPlant
@@ -132,7 +131,8 @@ class World:
         a = self.arm
         if a.ref_stamp is not None and (np.any(a.ref_qd) or np.any(a.ref_qdd)):
             return False
-        return bool(np.all(np.abs(a.qd) < 1e-7) and np.all(np.abs(a.q - a.ref_q) < 1e-6) and np.all(np.abs(a.acc) < 1e-6))
+        return bool(np.all(np.abs(a.qd) < 1e-7) and np.all(np.abs(a.q - a.ref_q) < 1e-6)
+                    and np.all(np.abs(a.acc) < 1e-6))
 
     # ------------------------------------------------------------------ time
     def advance(self, t: float) -> Outputs:
