@@ -53,7 +53,7 @@ class Surface:
 
 
 # Fitted by fit_surface() at FIT_CONDITIONS (see tests/sim/test_bounce_fit.py, which refits them).
-INDOOR_HARD = Surface("indoor_hard", cor_vertical=0.71, friction=0.1707, tangential_cor=0.7687)
+INDOOR_HARD = Surface("indoor_hard", cor_vertical=0.71, friction=0.1691, tangential_cor=0.7681)
 LAB_FLOOR = Surface("lab_floor", cor_vertical=0.70, friction=0.30, tangential_cor=0.7373)
 # ITF drop test base: bounce height ratio ~0.555 (135-147 of 254 cm) -> e ~0.75 with drag.
 CONCRETE = Surface("concrete", cor_vertical=0.77, friction=0.6, tangential_cor=0.0)
@@ -123,15 +123,15 @@ class FitCase:
 
 
 # Incoming conditions (simulated, see tests/sim/test_bounce_fit.py): the first bounce of court-8m's
-# mean launch (8.01 m/s at 48 deg from 1.3 m, aimed at the nominal contact point) flat, with 10 rev/s
+# mean launch (8.01 m/s at 48 deg from 1.35 m, aimed at the nominal contact point) flat, with 10 rev/s
 # of topspin and with 10 rev/s of backspin (a ball machine's gentle setting); for the lab floor,
 # lab-launcher's mean launch (6.79 m/s at 45 deg from 1.3 m). The balls arrive steeply (~58 deg).
 _REV = 2.0 * math.pi
 FIT_CONDITIONS: dict[str, tuple[FitCase, ...]] = {
     "indoor_hard": (
-        FitCase("flat", (-4.50, -0.64, -7.37), (0.0, 0.0, 0.0), (0.49, 0.54, 0.71)),
-        FitCase("topspin", (-4.46, -0.63, -7.40), (6.8, -47.5, 0.0), (0.60, 0.54, 0.73)),
-        FitCase("backspin", (-4.55, -0.65, -7.34), (-6.7, 47.0, 0.0), (0.57, 0.54, 0.69)),
+        FitCase("flat", (-4.50, -0.64, -7.43), (0.0, 0.0, 0.0), (0.49, 0.54, 0.71)),
+        FitCase("topspin", (-4.45, -0.63, -7.46), (6.7, -47.4, 0.0), (0.60, 0.54, 0.73)),
+        FitCase("backspin", (-4.54, -0.65, -7.40), (-6.7, 46.9, 0.0), (0.57, 0.54, 0.69)),
     ),
     "lab_floor": (FitCase("flat", (-4.18, -0.63, -6.66), (0.0, 0.0, 0.0), (0.37, 0.60, 0.70)),),
 }

@@ -16,7 +16,7 @@ feeder:
   position_m:           # release point of the launcher's wheels
     x: {mean: 7.9, std: 0.0}
     y: {mean: 0.0, std: 0.0}
-    z: {mean: 1.3, std: 0.0}
+    z: {mean: 1.35, std: 0.0}
   speed_mps: {mean: 8.01, std: 0.18}           # Table I: 8.01 m/s on average
   elevation_deg: {mean: 48.0, std: 1.3}
   azimuth_deg: {mean: 0.0, std: 1.6}           # about the aim at the nominal forehand contact point
