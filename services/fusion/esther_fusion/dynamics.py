@@ -28,8 +28,8 @@ F64 = NDArray[np.float64]
 N_STATE = 9
 I9 = np.eye(N_STATE)
 
-# Air density 1.21 kg/m^3, ball radius 0.0335 m, mass 0.0575 kg (REFERENCE.md).
-_RHO = 1.21
+# Air density 1.225 kg/m^3 (sea-level standard), ball radius 0.0335 m, mass 0.0575 kg (REFERENCE.md).
+_RHO = 1.225
 _R = 0.0335
 _M = 0.0575
 _AREA = np.pi * _R * _R
@@ -42,8 +42,8 @@ class BallModel:
     gravity: float = 9.81
     # 0.5 rho A C_d / m with C_d 0.507 (Cross & Lindsey free-flight value), 1/m.
     k_drag: float = 0.5 * _RHO * _AREA * 0.507 / _M
-    # 0.5 rho A r (C_L/S) / m with C_L/S ~ 1/(1+2S) ~ 0.6 at S ~ 0.3, dimensionless per rad.
-    k_lift: float = 0.5 * _RHO * _AREA * _R * 0.6 / _M
+    # 0.5 rho A r (C_L/S) / m with C_L/S ~ 1/(1+2S) ~ 0.5 at S ~ 0.5 (20 rev/s at 8 m/s), per rad.
+    k_lift: float = 0.5 * _RHO * _AREA * _R * 0.5 / _M
     radius: float = _R
     # Bounce (Cross 2002/2005): v_z+ = -e v_z-; friction (coefficient mu, at most mu times the
     # normal impulse) acts against the contact point's slip c = v_t + w x (0, 0, -r); a ball whose
@@ -117,8 +117,8 @@ def _axpy(a: float, d: list[float], x: list[float]) -> list[float]:
 def rk4(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64, F64 | None]:
     """One RK4 step of length ``h`` (no bounce): the new state and d(new state)/d(x).
 
-    The Jacobian is the Taylor series of exp(h A) to third order with A at the step's midpoint
-    (the flow's own Jacobian to O(h^4); ``h |A|`` is below 0.01 for every step the filter takes).
+    The Jacobian is the Taylor series of exp(h A) with A at the step's midpoint, to third order
+    (second for steps of 10 ms or less, where the next term is below 1e-9).
     """
     xl = x.tolist()
     k1 = _f(xl, m)
@@ -131,6 +131,8 @@ def rk4(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64
     if not with_jacobian:
         return x1, None
     hA = h * _jac(x3l, m)
+    if h <= 0.01:  # the third-order term is below 1e-9 here: one product instead of two
+        return x1, I9 + hA + 0.5 * (hA @ hA)
     return x1, I9 + hA + (hA @ (0.5 * I9 + hA / 6.0)) @ hA
 
 

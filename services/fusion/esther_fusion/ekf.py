@@ -19,10 +19,11 @@ H[0, 0] = H[1, 1] = H[2, 2] = 1.0
 
 @dataclass(frozen=True)
 class NoiseModel:
-    # White acceleration noise: what the model misses (drag/lift law, wind), m^2/s^3.
-    accel_psd: float = 0.05
-    # Random walk of the effective spin, (rad/s)^2/s: spin decays slowly in flight.
-    spin_psd: float = 50.0
+    # White acceleration noise: what the model misses (drag and lift laws, ~0.1 m/s^2), m^2/s^3.
+    # Larger values hide the lift of a 20 rev/s spin (0.6 m/s^2) in noise and slow its estimate.
+    accel_psd: float = 0.01
+    # Random walk of the effective spin, (rad/s)^2/s: spin decays slowly in flight (time constant s).
+    spin_psd: float = 10.0
     # Longest RK4 step: the flight's time scale (1 / (k_drag |v|) ~ 5 s) makes 20 ms very accurate.
     max_step_s: float = 0.02
 
@@ -107,7 +108,7 @@ def rollout(
     noise: NoiseModel,
     *,
     horizon_s: float = 4.0,
-    step_s: float = 0.05,
+    step_s: float = 0.1,
     max_bounces: int = 2,
 ) -> Crossing:
     """Propagate the mean and covariance until the ball crosses x = plane_x (either direction).
@@ -131,7 +132,7 @@ def rollout(
             # Crossed inside this step: locate it by the secant on x, then step there exactly.
             tau = step_s * (x[0] - plane_x) / (x[0] - xn[0])
             for _ in range(3):
-                rc = step(x, tau, model)
+                rc = step(x, tau, model, with_jacobian=False)
                 f = deriv(rc.x, model)
                 if abs(f[0]) < 1e-9:
                     break

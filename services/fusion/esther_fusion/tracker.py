@@ -71,6 +71,10 @@ class Counters:
     contacts: int = 0  # a consistent new flight replaced the track (racket contact, new ball)
 
 
+def astuple_counters(c: Counters) -> tuple[int, int, int, int, int]:
+    return (c.fused, c.gated, c.tracks_started, c.tracks_lost, c.contacts)
+
+
 @dataclass
 class Track:
     g: Gaussian
@@ -82,7 +86,8 @@ class Track:
     rejects_in_row: int = 0
 
     def copy(self) -> Track:
-        return replace(self, g=Gaussian(self.g.x.copy(), self.g.P.copy()))
+        return Track(Gaussian(self.g.x.copy(), self.g.P.copy()), self.t, self.flight_id, self.detections,
+                     self.bounced, self.last_fused, self.rejects_in_row)
 
 
 @dataclass
@@ -97,7 +102,7 @@ class TrackState:
             None if self.track is None else self.track.copy(),
             list(self.pending),
             self.flights,
-            replace(self.counters),
+            Counters(*astuple_counters(self.counters)),
         )
 
 
@@ -285,7 +290,7 @@ class Fusion:
 
     def __init__(self, model: BallModel | None = None, noise: NoiseModel | None = None,
                  cfg: TrackerConfig | None = None, limits: Limits | None = None, *,
-                 rollout_step_s: float = 0.05, horizon_s: float = 4.0) -> None:
+                 rollout_step_s: float = 0.1, horizon_s: float = 4.0) -> None:
         self.rollout_step_s = rollout_step_s
         self.horizon_s = horizon_s
         self.model = model or BallModel()

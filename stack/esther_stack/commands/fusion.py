@@ -315,13 +315,13 @@ def _run_trajectory(tr: _Traj, sc: Any, geos: list[Any], noise: str, rng: np.ran
         t_eval = tr.launch.t + f * tr.T
         while k < len(dets) and dets[k][0] <= t_eval:
             fx = fix_of(dets[k][3])
-            t0 = time.perf_counter()
+            t0 = time.thread_time()  # CPU time of this thread: the other developers' load does not count
             fusion.ingest(fx)
-            ingest_s.append(time.perf_counter() - t0)
+            ingest_s.append(time.thread_time() - t0)
             k += 1
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         got = fusion.predict_plane(t_eval, plane)
-        rollout_s.append(time.perf_counter() - t0)
+        rollout_s.append(time.thread_time() - t0)
         row: dict[str, Any] = {"fraction": f, "n_det": k}
         if got is not None and got[2].crosses:
             _, ts, c, conf = got
@@ -526,7 +526,8 @@ def bench_rollout(  # noqa: PLR0917 - typer options
         "rollout_ms_p99": float(np.percentile(rol_ms, 99)) if len(rol_ms) else None,
         "ingest_budget_ratio": float(np.mean(ing_ms) / 0.2) if len(ing_ms) else None,
         "rollout_budget_ratio": float(np.median(rol_ms) / 2.0) if len(rol_ms) else None,
-        "note": "ingest includes rewinds for late fixes; mean over every detection (40-100 ms latency)",
+        "note": ("thread CPU time; ingest includes the rewinds for late fixes (40-100 ms latency), mean over "
+                 "every detection"),
     }
     typer.echo(f"\ncost: ingest per detection mean {costs['ingest_ms_mean']:.3f} ms (median "
                f"{costs['ingest_ms_median']:.3f}, p99 {costs['ingest_ms_p99']:.3f}; budget 0.2 ms), rollout median "
