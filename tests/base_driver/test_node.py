@@ -154,3 +154,20 @@ def test_malformed_inputs_are_counted_not_fatal() -> None:
     r.h.run_for(0.1)
     assert r.h.nodes[1].ctx.bus.stats.rejected_count() == 3
     assert r.h.scheduler.errors == 0
+
+
+def test_localization_after_a_2m_dash_with_wheel_slip() -> None:
+    """Planned at the measured full acceleration and braking: the simulated tyres slip."""
+    r = Rig(accel_mps2=CHAIR.accel_mps2, decel_mps2=CHAIR.decel_mps2)
+    r.h.run_for(1.0)  # standing still: the filter learns the IMU biases
+    assert r.request(s.RobotMode.AUTONOMOUS).accepted
+    r.drive(2.0, 0.0, 0.0, 3.5)
+    slips = sum(1 for *_, sl in r.world.trace if sl)
+    assert slips > 20, "the dash did not make the wheels slip"
+    assert r.node.ekf.slip_events >= 1
+    st = r.world.plant.state
+    est = r.states[-1]
+    err = math.hypot(est.x - st.x, est.y - st.y)
+    print(f"2 m dash: {slips} slipping plant samples, final position error {err * 100:.2f} cm")
+    assert st.x > 1.8
+    assert err <= 0.03

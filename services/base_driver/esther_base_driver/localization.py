@@ -7,9 +7,11 @@ from LiDAR odometry is fused as what it is: a relative measurement).
 - The IMU's forward acceleration drives v between measurements (a control input), its gyro
   measures omega + bias: 400 Hz of both.
 - Wheel odometry (encoder counts at 250 Hz) measures v and omega. When the wheels slip (hard
-  starts and stops) the wheel speed disagrees with the IMU-propagated speed beyond what the noise
-  allows: the update is refused and ``slip`` is raised for a while; v then rides on the IMU until
-  the tyres grip again.
+  starts and stops) the wheels' acceleration over the last 100 ms disagrees with the IMU's (the
+  tyre spins up faster, or locks, while the chair's body follows the grip): the wheel updates are
+  refused and ``slip`` is raised until they agree again; v then rides on the IMU. Comparing
+  accelerations, not speeds, keeps the detector independent of the filter's own state, so a slow
+  slip cannot drag the filter along and then hide.
 - LiDAR odometry (20 Hz) measures the displacement since the previous scan.
 
 Pure: every method takes the measurement's time; nothing reads a clock.
@@ -18,6 +20,7 @@ Pure: every method takes the measurement's time; nothing reads a clock.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,13 +46,11 @@ class EkfParams:
     yaw_rate_walk_rps2: float = 4.0
     # Wheel speeds from 8192-CPR counts over 4 ms are good to ~3 mm/s; the rest is tyre deformation.
     wheel_speed_noise_mps: float = 0.01
-    # Slip: a wheel speed innovation beyond this many sigma and this absolute size.
-    slip_gate_sigma: float = 4.0
-    slip_min_mps: float = 0.03
-    slip_hold_s: float = 0.15  # keep refusing wheel speeds this long after the last disagreement
-    # A "slip" longer than any real one (tyres grip again within tenths of a second) means the filter
-    # drifted: the wheels are believed again.
-    slip_max_s: float = 0.6
+    # Slip: the wheels' and the IMU's forward accelerations, each averaged over this window, differ
+    # by more than the threshold. Noise over 100 ms: ~0.05 m/s^2 from the counts, ~0.01 from the IMU.
+    slip_window_s: float = 0.1
+    slip_accel_mps2: float = 0.15
+    slip_hold_s: float = 0.1  # keep refusing wheel speeds this long after the last disagreement
     # LiDAR odometry between two scans (kiss-icp on a court hall: millimetres).
     lidar_pos_noise_m: float = 0.005
     lidar_yaw_noise_rad: float = 0.003
@@ -67,7 +68,8 @@ class BaseEkf:
         self.accel_in = 0.0
         self.t_imu = -math.inf
         self.slip_until = -math.inf
-        self.slip_start = -math.inf
+        self._wheel_hist: deque[tuple[float, float]] = deque()
+        self._imu_hist: deque[tuple[float, float]] = deque()
         self.slip_events = 0
         self.wheel_updates = 0
         self.wheel_rejected = 0
@@ -120,6 +122,7 @@ class BaseEkf:
         self.predict(t)
         self.accel_in = accel_x
         self.t_imu = t
+        self._imu_hist.append((t, accel_x))
         H = np.zeros((1, N))
         H[0, IW] = H[0, IBG] = 1.0
         self._update(np.array([gyro_z]), np.array([self.x[IW] + self.x[IBG]]), H,
@@ -129,22 +132,28 @@ class BaseEkf:
         """Fuse wheel odometry; False (and slip raised) if it disagrees with the IMU-propagated speed."""
         self.predict(t)
         p = self.p
+        self._wheel_hist.append((t, v_meas))
+        while len(self._wheel_hist) > 2 and self._wheel_hist[1][0] <= t - p.slip_window_s:
+            self._wheel_hist.popleft()
+        while self._imu_hist and self._imu_hist[0][0] <= t - p.slip_window_s:
+            self._imu_hist.popleft()
+        t_old, v_old = self._wheel_hist[0]
+        imu_live = t - self.t_imu <= p.imu_timeout_s
+        if imu_live and t - t_old >= 0.5 * p.slip_window_s and self._imu_hist:
+            a_wheel = (v_meas - v_old) / (t - t_old)
+            a_imu = sum(a for _, a in self._imu_hist) / len(self._imu_hist) - float(self.x[IBA])
+            if abs(a_wheel - a_imu) > p.slip_accel_mps2:
+                if t > self.slip_until:
+                    self.slip_events += 1
+                self.slip_until = t + p.slip_hold_s
+        if t <= self.slip_until:
+            self.wheel_rejected += 1
+            return False
         H = np.zeros((2, N))
         H[0, IV] = 1.0
         H[1, IW] = 1.0
         sw = p.wheel_speed_noise_mps
         R = np.diag([sw ** 2 / 2.0, 2.0 * sw ** 2 / track_m ** 2])
-        y_v = v_meas - self.x[IV]
-        s_v = math.sqrt(self.P[IV, IV] + R[0, 0])
-        imu_live = t - self.t_imu <= p.imu_timeout_s
-        if imu_live and abs(y_v) > max(p.slip_gate_sigma * s_v, p.slip_min_mps):
-            if t > self.slip_until:
-                self.slip_events += 1
-                self.slip_start = t
-            self.slip_until = t + p.slip_hold_s
-        if t <= self.slip_until and t - self.slip_start <= p.slip_max_s:
-            self.wheel_rejected += 1
-            return False
         self._update(np.array([v_meas, omega_meas]), np.array([self.x[IV], self.x[IW]]), H, R)
         self.wheel_updates += 1
         return True

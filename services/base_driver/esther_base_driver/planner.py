@@ -167,12 +167,13 @@ class Tolerances:
     drive_heading_rad: float = 0.1
     drive_yaw_rate_rps: float = 0.3  # ... and the turn has all but stopped
     steer_reserve: float = 0.2  # share of the wheels' acceleration kept for steering on a line
-    steer_reserve_above_rad: float = 0.05
+    steer_reserve_above_rad: float = 0.01
     steer_gain: float = 3.0  # rad/s of yaw rate per rad of heading error while driving
     steer_rate_rps: float = 0.6
     # Goals closer than this are reached by driving along the present heading (no turn first).
     straight_lateral_m: float = 0.05
     lookahead_m: float = 0.5
+    near_m: float = 0.25  # within this of the goal: drive along the heading only, then align
 
 
 class Planner:
@@ -211,7 +212,11 @@ class Planner:
             dist = math.hypot(dx, dy)
             c, s_ = math.cos(yaw), math.sin(yaw)
             along, lateral = c * dx + s_ * dy, -s_ * dx + c * dy
-            arrived = dist <= tol.position_m or (st.phase == "align" and dist <= 2.0 * tol.position_m)
+            # Close to the goal only the error along the heading is driven out: turning in place to fix
+            # a few centimetres sideways would cost two turns and seconds.
+            near = dist <= tol.near_m
+            err = abs(along) if near else dist
+            arrived = err <= tol.position_m or (st.phase == "align" and err <= 2.0 * tol.position_m)
             if arrived:
                 st.phase = "align"
                 v_next = online_speed(along, st.v, lim.accel_mps2, lim.decel_mps2, lim.speed_mps, dt)
@@ -220,7 +225,11 @@ class Planner:
                 lookahead = max(abs(along), tol.lookahead_m)
                 on_line = abs(lateral) <= tol.straight_lateral_m or (
                     st.phase == "drive" and abs(lateral) <= 0.5 * lookahead)
-                if on_line and abs(along) > 2.0 * abs(lateral):
+                if near:  # steer out what is left sideways while driving, never turn in place for it
+                    heading_err = math.atan2(lateral, tol.lookahead_m) * math.copysign(1.0, along)
+                    heading_err *= min(1.0, abs(st.v) / 0.2)
+                    signed = along
+                elif on_line and abs(along) > 2.0 * abs(lateral):
                     # Near the line to the goal: drive along the heading, steering toward the line with
                     # a minimum look-ahead so that the correction stays gentle close to the goal.
                     heading_err = math.atan2(lateral, lookahead) * math.copysign(1.0, along)
@@ -233,7 +242,9 @@ class Planner:
                     signed = direction * dist * max(0.0, math.cos(heading_err))
                 if travel_limit_m is not None:
                     signed = math.copysign(min(abs(signed), max(0.0, travel_limit_m)), signed)
-                if st.phase == "drive":
+                if near:
+                    driving = True
+                elif st.phase == "drive":
                     driving = abs(heading_err) <= 3.0 * tol.drive_heading_rad  # hysteresis
                 else:
                     driving = abs(heading_err) <= tol.drive_heading_rad and abs(st.omega) <= tol.drive_yaw_rate_rps
