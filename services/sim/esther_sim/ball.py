@@ -149,9 +149,9 @@ def _vec(a: Floats) -> Vec:
 
 @dataclass
 class FlightSettings:
-    rtol: float = 1e-8
-    atol: float = 1e-9
-    max_step_s: float = 0.25
+    rtol: float = 1e-7
+    atol: float = 1e-7  # m, m/s, rad/s: far below what any consumer resolves
+    max_step_s: float = 0.1
     # Below this incoming vertical speed a bounce rises < 1.3 cm: the ball rolls to rest; we stop it.
     settle_speed_mps: float = 0.5
     max_flight_s: float = 30.0
