@@ -11,7 +11,7 @@ from flightlib import Truth, crossing, fly, sample
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from esther_fusion.tracker import Fix, Fusion
+from esther_fusion.tracker import Fix, Fusion, TrackerConfig
 
 R_ANISO = np.diag([0.01**2, 0.015**2, 0.05**2])
 
@@ -221,3 +221,21 @@ def test_hostile_input_never_crashes_and_every_rejection_is_counted(ops, rnd) ->
     k = f.state.counters
     # every accepted fix is fused, gated, or still waiting to start a track (or pruned with it)
     assert accepted >= 0 and k.fused + k.gated <= accepted + c.replayed
+
+
+def test_a_rigs_constant_bias_is_learned_and_removed() -> None:
+    tr = flight()
+    fs = fixes(tr, 0.9, R=np.eye(3) * 0.005**2)
+    off = np.array([0.0, 0.06, 0.0])
+    biased = [Fix(x.rig_id, x.seq, x.stamp, x.z + off if x.rig_id == "r0" else x.z, x.R) for x in fs]
+    on, off_ = Fusion(), Fusion(cfg=TrackerConfig(self_calibrate=False))
+    for x in biased:
+        on.ingest(x)
+        off_.ingest(x)
+    N, s = on.state.rig_bias["r0"]
+    b = np.linalg.solve(N, s)[:3]
+    assert b[1] > 0.03 and abs(b[0]) < 0.02 and abs(b[2]) < 0.02
+    truth_y = sample(tr, 0.9)[1]
+    ta, tb = on.state_at(0.9), off_.state_at(0.9)
+    assert ta is not None and tb is not None
+    assert abs(ta[1].x[1] - truth_y) < abs(tb[1].x[1] - truth_y)

@@ -67,6 +67,10 @@ class TrackSettings(BaseModel):
     rig_position_std_m: float = Field(default=_T.rig_position_std_m, ge=0.0, le=1.0)
     rig_rotation_std_rad: float = Field(default=_T.rig_rotation_std_rad, ge=0.0, le=0.1)
     rig_clock_std_s: float = Field(default=_T.rig_clock_std_s, ge=0.0, le=0.1)
+    # Learn each rig's bias from its innovations (its calibration error is fixed for a session).
+    self_calibrate: bool = _T.self_calibrate
+    self_calibrate_rotation: bool = _T.self_calibrate_rotation
+    rig_bias_residual: float = Field(default=_T.rig_bias_residual, ge=0.0, le=1.0)
 
     def tracker_config(self) -> TrackerConfig:
         return TrackerConfig(
@@ -77,7 +81,8 @@ class TrackSettings(BaseModel):
             history_s=self.history_s, min_detections_confident=self.min_detections_confident,
             confident_point_std_m=self.confident_point_std_m, confident_time_std_s=self.confident_time_std_s,
             rig_position_std_m=self.rig_position_std_m, rig_rotation_std_rad=self.rig_rotation_std_rad,
-            rig_clock_std_s=self.rig_clock_std_s,
+            rig_clock_std_s=self.rig_clock_std_s, self_calibrate=self.self_calibrate,
+            self_calibrate_rotation=self.self_calibrate_rotation, rig_bias_residual=self.rig_bias_residual,
         )
 
 

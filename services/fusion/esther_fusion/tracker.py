@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from esther_fusion.dynamics import F64, N_STATE, BallModel
-from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, predict, rollout, update
+from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, inv3, predict, rollout, update
 
 # chi-square 3 dof, 0.999: a true fix is gated out once in a thousand.
 CHI2_3_999 = 16.27
@@ -35,6 +35,8 @@ class Fix:
     z: F64  # (3,) position, m
     R: F64  # (3, 3) covariance, m^2
     depth: float | None = None  # distance along the rig's optical axis, m (scales its aim error)
+    floor: float = 0.0  # isotropic variance added to R for the rig's calibration (set by Fusion), m^2
+    ray: F64 | None = None  # rig to ball (m), from R's depth axis and ``depth`` (set by Fusion)
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,15 @@ class TrackerConfig:
     rig_rotation_std_rad: float = 0.002
     rig_clock_std_s: float = 0.002
     default_depth_m: float = 8.0  # for a fix that does not say how far its rig is
+    # Self-calibration: each rig's pose error (a translation and, where its fixes say where the rig
+    # is, a small rotation about it) is learned from its innovations, weighted by its own
+    # covariance, and removed from its fixes; what remains unmodelled keeps this share of the floor.
+    self_calibrate: bool = True
+    # The rotation about the rig needs its line of sight (from the fix's covariance and depth);
+    # on the simulated court a constant bias (the rotation's effect at a typical distance) did
+    # better within one flight, so it is off by default.
+    self_calibrate_rotation: bool = False
+    rig_bias_residual: float = 0.25
 
 
 @dataclass
@@ -96,6 +107,9 @@ class TrackState:
     pending: list[Fix] = field(default_factory=list)
     flights: int = 0  # flight ids handed out
     counters: Counters = field(default_factory=Counters)
+    # rig id -> information matrix and vector of its pose error (translation, rotation), world
+    # frame; the arrays are replaced, never mutated, so copies can share them
+    rig_bias: dict[str, tuple[F64, F64]] = field(default_factory=dict)
 
     def copy(self) -> TrackState:
         return TrackState(
@@ -103,6 +117,7 @@ class TrackState:
             list(self.pending),
             self.flights,
             Counters(*astuple_counters(self.counters)),
+            dict(self.rig_bias),
         )
 
 
@@ -187,6 +202,36 @@ def _try_start(pending: list[Fix], model: BallModel, cfg: TrackerConfig) -> Gaus
     return None
 
 
+def _bias_jacobian(fix: Fix) -> F64:
+    """d(bias)/d(pose error): translation, and rotation about the rig (-[ray]x) when known."""
+    A = np.zeros((3, 6))
+    A[0, 0] = A[1, 1] = A[2, 2] = 1.0
+    if fix.ray is not None:
+        qx, qy, qz = fix.ray
+        A[:, 3:] = [[0.0, qz, -qy], [-qz, 0.0, qx], [qy, -qx, 0.0]]
+    return A
+
+
+def _bias_prior(cfg: TrackerConfig, fix: Fix) -> F64:
+    """Information of the pose-error prior; without the rotation, the translation takes the floor."""
+    t_var = cfg.rig_position_std_m**2 if fix.ray is not None else fix.floor
+    return np.diag([1.0 / t_var] * 3 + [1.0 / cfg.rig_rotation_std_rad**2] * 3)
+
+
+def _learn_bias(state: TrackState, fix: Fix, prior: Gaussian, clock: F64, cfg: TrackerConfig) -> None:
+    """Add one innovation (fix minus the prediction before it) to its rig's pose-error estimate."""
+    R_raw = fix.R - fix.floor * np.eye(3)
+    W = inv3(R_raw + prior.P[:3, :3] + clock)
+    if W is None:
+        return
+    A = _bias_jacobian(fix)
+    y = fix.z - prior.x[:3]
+    old = state.rig_bias.get(fix.rig_id)
+    N0, s0 = old if old is not None else (_bias_prior(cfg, fix), np.zeros(6))
+    AtW = A.T @ W
+    state.rig_bias[fix.rig_id] = (N0 + AtW @ A, s0 + AtW @ y)
+
+
 def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cfg: TrackerConfig) -> None:
     """Fuse one valid fix into ``state`` (in place). Fixes must come in stamp order."""
     c = state.counters
@@ -200,9 +245,19 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
         tr.g, tr.t = g, max(tr.t, fix.stamp)
         tr.bounced = tr.bounced or bounces > 0
         v = g.x[3:6]
-        R = fix.R + (cfg.rig_clock_std_s**2) * np.outer(v, v)
-        res = update(g, fix.z, R, cfg.gate_nis)
+        clock = (cfg.rig_clock_std_s**2) * np.outer(v, v)
+        z, R = fix.z, fix.R + clock
+        info = state.rig_bias.get(fix.rig_id) if cfg.self_calibrate and fix.floor > 0.0 else None
+        if info is not None:
+            C = np.linalg.inv(info[0])
+            A = _bias_jacobian(fix)
+            R_raw = fix.R - fix.floor * np.eye(3)
+            z = fix.z - A @ (C @ info[1])
+            R = R_raw + A @ C @ A.T + (cfg.rig_bias_residual * fix.floor) * np.eye(3) + clock
+        res = update(g, z, R, cfg.gate_nis)
         if res.accepted:
+            if cfg.self_calibrate and fix.floor > 0.0:
+                _learn_bias(state, fix, g, clock, cfg)
             tr.g = res.g
             tr.detections += 1
             tr.last_fused = fix.stamp
@@ -302,6 +357,7 @@ class Fusion:
         self._hist: list[_Entry] = []
         self._stamps: list[float] = []
         self._seen: set[tuple[str, int]] = set()
+        self._rays: dict[str, F64] = {}
         self.last_error = ""
 
     @property
@@ -347,7 +403,18 @@ class Fusion:
         c = self.cfg
         d = fix.depth if fix.depth is not None else c.default_depth_m
         floor = c.rig_position_std_m**2 + 2.0 * (d * c.rig_rotation_std_rad) ** 2
-        return replace(fix, R=fix.R + floor * np.eye(3))
+        ray = None
+        if c.self_calibrate_rotation and fix.depth is not None:
+            ev, vec = np.linalg.eigh(fix.R)
+            if ev[2] > 10.0 * ev[1]:  # a stereo fix: its long axis is the rig's line of sight
+                u = vec[:, 2]
+                prev = self._rays.get(fix.rig_id)
+                # The sign: as this rig's last ray, or (first) looking down from its tripod.
+                if (prev is not None and float(u @ prev) < 0.0) or (prev is None and u[2] > 0.0):
+                    u = -u
+                self._rays[fix.rig_id] = u
+                ray = fix.depth * u
+        return replace(fix, R=fix.R + floor * np.eye(3), floor=floor, ray=ray)
 
     def _prune(self) -> None:
         cut = self.newest - self.cfg.history_s
