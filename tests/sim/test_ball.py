@@ -209,3 +209,11 @@ def test_a_fast_ball_cannot_pass_through_the_net_between_samples() -> None:
         else:
             assert abs(first.position[0] - court.NET_X_M) <= court.BALL_RADIUS_M + 1e-9
     assert seen == {FlightEventKind.NET, FlightEventKind.TAPE, FlightEventKind.BOUNCE}
+
+
+def test_a_state_set_inside_the_floor_starts_on_it_and_bounces() -> None:
+    f = BallFlight(0.0, (0.0, 0.0, 0.01), (3.0, 0.0, -2.0), (0.0, 0.0, 0.0), hall=FLOOR)
+    assert f.state(0.0).position[2] == pytest.approx(court.BALL_RADIUS_M)
+    ev = f.advance(0.5)
+    assert ev[0].kind == FlightEventKind.BOUNCE and ev[0].t == 0.0
+    assert f.state(0.1).position[2] > court.BALL_RADIUS_M

@@ -218,6 +218,7 @@ class BallFlight:
         self._y = np.array([*position, *velocity, *spin], dtype=float)
         if not np.all(np.isfinite(self._y)):
             raise ValueError("ball state must be finite")
+        self._y[2] = max(self._y[2], self.ball.radius_m)  # never inside the floor
         self._dead_at = None
         self._dead_state = None
         self._tape_hits = 0
