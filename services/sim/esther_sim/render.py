@@ -319,12 +319,60 @@ def _illumination(cam: CameraModel, light: Lighting) -> F32:
     return base[:, :, None] * np.asarray(light.white_balance, dtype=np.float32)[None, None, :]
 
 
-def _rays(cam: CameraModel, pose: Pose, uv: F64) -> tuple[F64, F64]:
+def _newton_undistort(target: F64, start: F64, dist: F64, iterations: int = 4) -> tuple[F64, NDArray[np.bool_]]:
+    """Solve distort(x) = target (normalized coordinates) by Newton's method from ``start``; also
+    says where it converged."""
+    k1, k2, p1, p2, k3 = (float(v) for v in dist)
+    x, y = start[:, 0].copy(), start[:, 1].copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        g = 2 * k1 + r2 * (4 * k2 + 6 * k3 * r2)
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        a = radial + g * x * x + 2 * p1 * y + 6 * p2 * x
+        b = g * x * y + 2 * p1 * x + 2 * p2 * y
+        d = radial + g * y * y + 6 * p1 * y + 2 * p2 * x
+        det = a * d - b * b
+        ex, ey = xd - target[:, 0], yd - target[:, 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = x - (d * ex - b * ey) / det
+            y = y - (a * ey - b * ex) / det
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    res = np.hypot(x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - target[:, 0],
+                   y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - target[:, 1])
+    ok = np.isfinite(res) & (res < 1e-9)
+    out = np.stack([x, y], axis=1)
+    out[~ok] = start[~ok]
+    return out, ok
+
+
+class _Undistorter:
+    """Pixel -> undistorted normalized coordinates by Newton's method on the forward lens model
+    (to ~1e-12 px). Beyond the radius where the lens polynomial stays invertible (a few pixels at
+    the very corners of the wide binned VGA mode) OpenCV's iteration gives an approximate ray."""
+
+    def __init__(self, cam: CameraModel) -> None:
+        self.K, self.dist = cam.K, cam.dist
+
+    def __call__(self, uv: F64) -> F64:
+        K = self.K
+        target = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
+        out, ok = _newton_undistort(target, target, self.dist, 6)
+        if not ok.all():
+            bad = ~ok
+            cvn = cv2.undistortPoints(uv[bad].reshape(-1, 1, 2), K, self.dist, criteria=_UNDISTORT)
+            out[bad] = np.asarray(cvn, dtype=float).reshape(-1, 2)
+        return out
+
+
+def _rays(und: _Undistorter, pose: Pose, uv: F64) -> tuple[F64, F64]:
     """Undistorted normalized coordinates (N, 2) and unit world directions (N, 3) of pixel points."""
-    n = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.dist, criteria=_UNDISTORT).reshape(-1, 2)
+    n = und(uv)
     d = np.concatenate([n, np.ones((len(n), 1))], axis=1)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return np.asarray(n, dtype=float), np.asarray(d @ pose.R.T, dtype=float)
+    return n, np.asarray(d @ pose.R.T, dtype=float)
 
 
 def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _EyeView:
@@ -340,10 +388,11 @@ def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _
     nd = np.empty(n_px, dtype=np.float32)
     nc = np.empty((n_px, 3), dtype=np.float32)
     pix_angle = 1.0 / cam.fx
+    und = _Undistorter(cam)
     chunk = 1 << 17
     for s in range(0, n_px, chunk):
         e = min(n_px, s + chunk)
-        nrm, d = _rays(cam, pose, uv[s:e])
+        nrm, d = _rays(und, pose, uv[s:e])
         r = scene.trace(pose.t, d, pix_angle)
         norm[s:e], color[s:e], depth[s:e], obj[s:e] = nrm, r.color, r.depth, r.obj
         na[s:e], nd[s:e], nc[s:e] = r.net_alpha, r.net_depth, r.net_color
@@ -362,10 +411,13 @@ def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _
         else:
             mark[:, :-1] |= dm
             mark[:, 1:] |= dm
-    mark |= ob == OBJ_BOX
-    idx = np.flatnonzero(mark.ravel())
-    ss = max(1, scene.options.supersample)
-    if ss > 1 and len(idx):
+    tags = ob == OBJ_BOX
+    ss_tags = max(1, scene.options.supersample)
+    # Tags get the full n x n (their corners are what calibration measures); other edges one less.
+    for sel, ss in ((mark & ~tags, max(1, ss_tags - 1)), (tags, ss_tags)):
+        idx = np.flatnonzero(sel.ravel())
+        if ss <= 1 or not len(idx):
+            continue
         offs = (np.arange(ss) + 0.5) / ss - 0.5
         ox, oy = np.meshgrid(offs, offs)
         sub = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (ss*ss, 2)
@@ -373,7 +425,7 @@ def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _
         for s in range(0, len(idx), per):
             ii = idx[s:s + per]
             pts = (uv[ii][:, None, :] + sub[None, :, :]).reshape(-1, 2)
-            _, d = _rays(cam, pose, pts)
+            _, d = _rays(und, pose, pts)
             r = scene.trace(pose.t, d, pix_angle / ss)
             k = ss * ss
             color[ii] = r.color.reshape(-1, k, 3).mean(axis=1)
