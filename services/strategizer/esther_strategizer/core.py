@@ -26,7 +26,7 @@ from esther_shared import schemas as s
 from esther_shared import wam
 from esther_shared.geometry import F64, rot_z
 from esther_strategizer.intercept import Contact, InterceptConfig, centre_in_chair, plan_contact, solve_shoulder_pitch
-from esther_strategizer.stroke import brake_knots, joint_velocity_at_contact, lead_time, move_knots, stroke_knots
+from esther_strategizer.stroke import brake_knots, lead_time, move_knots, stroke_knots
 
 
 @dataclass(frozen=True)
@@ -300,7 +300,7 @@ class StrategizerCore:
     def _plan_msg(self, now: float, a: Active, status: s.PlanStatus, reason: str) -> s.StrokePlan:
         c = a.contact
         assert c is not None
-        speed = float(np.linalg.norm(wam.racket_velocity(c.q_contact, joint_velocity_at_contact(self.shape))))
+        speed = float(np.linalg.norm(c.racket_velocity))
         return s.StrokePlan(
             stamp=now, flight_id=a.flight_id, plan_id=a.plan_id, status=status, reason=reason[:200],
             contact_point=_v3(c.point), t_contact=c.t_contact, t_trigger=a.t_trigger,
@@ -382,8 +382,7 @@ def _j(q: Any) -> tuple[float, float, float, float, float, float, float]:
 
 
 def _command(now: float, plan_id: int, start: float, k: wam.Knots) -> s.ArmCommand:
-    pts = tuple(
-        s.JointTrajectoryPoint.model_construct(t=float(k.t[i]), q=_j(k.q[i]), qd=_j(k.qd[i]), qdd=_j(k.qdd[i]))
-        for i in range(len(k.t))
-    )
+    cons = s.JointTrajectoryPoint.model_construct
+    pts = tuple(cons(t=t, q=tuple(q), qd=tuple(qd), qdd=tuple(a))
+                for t, q, qd, a in zip(k.t.tolist(), k.q.tolist(), k.qd.tolist(), k.qdd.tolist(), strict=True))
     return s.ArmCommand(stamp=now, plan_id=plan_id, start=start, points=pts)

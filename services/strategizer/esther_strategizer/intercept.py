@@ -93,14 +93,23 @@ def distal_centre(shape: StrokeShape) -> tuple[float, float, float]:
 
 def centre_in_chair(shape: StrokeShape, q1: float, q2: float) -> F64:
     cx, cy, cz = distal_centre(shape)
-    u = np.array([cx * math.cos(q2) + cz * math.sin(q2), cy, cz * math.cos(q2) - cx * math.sin(q2)])
-    return wam.MOUNT.apply(rot_z(q1) @ u)
+    c2, s2, c1, s1 = math.cos(q2), math.sin(q2), math.cos(q1), math.sin(q1)
+    ux, uz = cx * c2 + cz * s2, cz * c2 - cx * s2
+    R, t = wam.MOUNT.R, wam.MOUNT.t
+    return R @ np.array([c1 * ux - s1 * cy, s1 * ux + c1 * cy, uz]) + t
+
+
+@functools.lru_cache(maxsize=16)
+def height_range(shape: StrokeShape, cfg: InterceptConfig) -> tuple[float, float]:
+    """Lowest and highest racket-centre height at contact the stroke allows, m."""
+    lo, hi = shoulder_pitch_range(shape, cfg)
+    return float(centre_in_chair(shape, 0.0, hi)[2]), float(centre_in_chair(shape, 0.0, lo)[2])
 
 
 def solve_shoulder_pitch(z: float, shape: StrokeShape, cfg: InterceptConfig) -> tuple[float | None, str]:
     """Shoulder pitch putting the racket centre at height ``z`` (the chair's ground at 0)."""
     lo, hi = shoulder_pitch_range(shape, cfg)
-    z_lo, z_hi = float(centre_in_chair(shape, 0.0, hi)[2]), float(centre_in_chair(shape, 0.0, lo)[2])
+    z_lo, z_hi = height_range(shape, cfg)
     if z > z_hi + 1e-9:
         return None, f"contact height {z:.2f} m above the stroke's reach {z_hi:.2f} m"
     if z < z_lo - 1e-9:
@@ -134,7 +143,7 @@ def aim_face(q_c: F64, chair: tuple[float, float, float], v_ball: F64, cfg: Inte
     h_dir = horiz / max(R, 1e-9)
     e = cfg.racket_cor
     n = V / max(float(np.linalg.norm(V)), 1e-9)
-    for _ in range(6):
+    for _ in range(4):
         v_out = v_ball + (1.0 + e) * float((V - v_ball) @ n) * n
         s = max(float(np.linalg.norm(v_out)), 1.0)
         k = GRAVITY_MPS2 * R * R / (2.0 * s * s)
@@ -169,7 +178,7 @@ def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg:
     p, v, t = point.copy(), velocity.copy(), t_cross
     q2: float | None = None
     p_c = np.zeros(3)
-    for _ in range(4):
+    for _ in range(3):
         if p[2] < cfg.min_height_m:
             return _refused(f"contact height {p[2]:.2f} m below the minimum {cfg.min_height_m:.3f} m", p, v, t)
         q2, why = solve_shoulder_pitch(float(p[2]), shape, cfg)

@@ -225,17 +225,33 @@ def move_knots(q_now: F64, v_now: F64, q_target: F64, shape: StrokeShape) -> wam
 
 
 def _assemble(profiles: list[Profile]) -> wam.Knots:
-    times = sorted({round(t, 12) for p in profiles for t in p.breakpoints()})
-    merged: list[float] = []
-    for t in times:
-        if not merged or t - merged[-1] > 1e-9:
-            merged.append(t)
-    if len(merged) == 1:
-        merged.append(merged[0] + 1e-3)
-    ts = np.asarray(merged)
-    Q, V, A = np.zeros((len(ts), 7)), np.zeros((len(ts), 7)), np.zeros((len(ts), 7))
+    """Merge per-joint profiles into knots at the union of their breakpoints (vectorised over joints)."""
+    n_j = len(profiles)
+    m = max(*(len(p.segments) for p in profiles), 1)
+    D, Acc = np.zeros((n_j, m)), np.zeros((n_j, m))
     for j, p in enumerate(profiles):
-        Q[:, j], V[:, j], A[:, j] = p.sample(ts)
+        for k, (d, a) in enumerate(p.segments):
+            D[j, k], Acc[j, k] = d, a
+    tb = np.array([p.t0 for p in profiles])[:, None] + np.concatenate([np.zeros((n_j, 1)), np.cumsum(D, 1)], 1)
+    qb, vb = np.zeros((n_j, m + 1)), np.zeros((n_j, m + 1))
+    qb[:, 0] = [p.q0 for p in profiles]
+    vb[:, 0] = [p.v0 for p in profiles]
+    for k in range(m):
+        qb[:, k + 1] = qb[:, k] + vb[:, k] * D[:, k] + 0.5 * Acc[:, k] * D[:, k] ** 2
+        vb[:, k + 1] = vb[:, k] + Acc[:, k] * D[:, k]
+    times = np.sort(tb.ravel())
+    ts = times[np.concatenate([[True], np.diff(times) > 1e-9])]
+    if len(ts) == 1:
+        ts = np.array([ts[0], ts[0] + 1e-3])
+    # Segments each joint has completed at each knot (a time within 1 ns of a breakpoint is past it).
+    done = (ts[None, :, None] >= tb[:, None, 1:] - 1e-9).sum(-1)
+    ak = np.take_along_axis(np.concatenate([Acc, np.zeros((n_j, 1))], 1), done, 1)
+    tau = np.where(done == m, 0.0, np.maximum(ts[None, :] - np.take_along_axis(tb, done, 1), 0.0))
+    vk = np.take_along_axis(vb, done, 1)
+    Q = np.take_along_axis(qb, done, 1) + vk * tau + 0.5 * ak * tau * tau
+    V = vk + ak * tau
+    A = ak.T.copy()
     A[-1] = 0.0
+    V = V.T.copy()
     V[-1] = np.where(np.abs(V[-1]) < 1e-9, 0.0, V[-1])
-    return wam.Knots(ts - ts[0], Q, V, A)
+    return wam.Knots(ts - ts[0], Q.T.copy(), V, A)

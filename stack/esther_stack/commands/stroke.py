@@ -323,7 +323,8 @@ def swing_profile(height_m: float = 1.36) -> dict[str, Any]:
 
 
 def planning_cost(n: int = 300) -> dict[str, float]:
-    """Time of one replan (a fresh prediction that moved enough to be replanned), ms."""
+    """Cost of one replan (a fresh prediction that moved enough to be replanned): the whole
+    ``on_prediction``, from the message to the ArmCommand, StrokePlan and BaseGoal, ms."""
     from esther_strategizer.core import StrategizerCore
 
     core = StrategizerCore()
@@ -337,16 +338,33 @@ def planning_cost(n: int = 300) -> dict[str, float]:
         now = 1.0 + i * 1e-3
         pred = s.BallPrediction(
             stamp=now, flight_id=1, plane_x=0.0, crosses=True, t_cross=2.9, t_cross_std=0.01,
-            point=(0.0, -1.14 + rng.normal(0, 0.02), 1.36 + rng.normal(0, 0.02)), covariance=Z3,
+            point=(0.0, -1.14 + 0.01 * (i % 7 - 3) + rng.normal(0, 1e-3), 1.36 + 0.01 * (i % 5 - 2)), covariance=Z3,
             velocity=(-7.0, 0.1, -1.0), bounces_before=1, confident=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = core.on_prediction(pred, now)
-        costs.append((time.perf_counter() - t0) * 1e3)
+        costs.append(((time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3))
         if out.command is None:
             raise RuntimeError(f"no replan: {out.events}")
     a = np.array(costs[20:])
-    return {"replans": int(a.size), "replan_mean_ms": float(a.mean()), "replan_p50_ms": float(np.median(a)),
-            "replan_p99_ms": float(np.percentile(a, 99))}
+    wall, cpu = a[:, 0], a[:, 1]
+    # CPU time of the planning thread is what the planner costs; wall time adds whatever else
+    # runs on this shared machine.
+    return {"replans": len(a), "replan_cpu_mean_ms": float(cpu.mean()), "replan_cpu_p50_ms": float(np.median(cpu)),
+            "replan_cpu_p99_ms": float(np.percentile(cpu, 99)), "replan_wall_p50_ms": float(np.median(wall)),
+            "replan_wall_p99_ms": float(np.percentile(wall, 99))}
+
+
+def _numpy_op_cost_us() -> float:
+    """What one tiny numpy operation costs here (a + a on 7 floats), to scale the planning cost:
+    the planner is a few hundred such operations."""
+    a = np.zeros(7)
+    best = math.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(20000):
+            a + a
+        best = min(best, (time.perf_counter() - t0) / 20000 * 1e6)
+    return best
 
 
 def plot(profile: dict[str, Any], path: Path) -> None:
@@ -388,6 +406,7 @@ def bench_stroke(
     """Racket-head speed over the swing, trigger-to-contact time, planning cost, hits on launches."""
     prof = swing_profile()
     cost = planning_cost()
+    cost["machine_numpy_add7_us"] = _numpy_op_cost_us()
     png_path = png or (json_out.with_suffix(".png") if json_out else Path("stroke_speed.png"))
     plot(prof, png_path)
     figures: dict[str, Any] = {
