@@ -3,7 +3,7 @@ drivers' hardware links (ODrive motor setpoints, WAM joint setpoints) consumed a
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import Field
 
@@ -11,7 +11,7 @@ from esther_shared import schemas as s
 from esther_shared.bus.core import Publisher
 from esther_shared.node import Node, ServiceSettings
 from esther_sim.feeder import load_scenario
-from esther_sim.world import Phase, World, WorldConfig
+from esther_sim.world import ModelRigsConfig, Phase, World, WorldConfig
 
 
 class WorldSettings(ServiceSettings):
@@ -23,6 +23,11 @@ class WorldSettings(ServiceSettings):
     gap_s: float = Field(default=4.0, ge=0.5, description="from an outcome to the next launch")
     truth_rate_hz: float = Field(default=250.0, gt=0.0, le=2000.0, description="rigs interpolate the ball from it")
     with_lidar: bool = Field(default=True, description="LiDAR scans cost ~ms each; off for fast benchmarks")
+    # Detections from a noise model instead of camera rigs rendering images: none, stereo (the rigs'
+    # own anisotropic model) or original (ESTHER's documented quadratic model).
+    model_detections: Literal["none", "stereo", "original"] = "none"
+    model_resolution: Literal["2K", "FHD", "HD", "VGA"] = "FHD"
+    rig_layout: str = Field(default="court", description="rig layout name or YAML path")
 
 
 class WorldNode(Node):
@@ -33,14 +38,19 @@ class WorldNode(Node):
         st: WorldSettings = self.settings  # type: ignore[assignment]
         k = self.ctx.keys
         scenario = load_scenario(st.scenario)
+        model = (ModelRigsConfig(noise=st.model_detections, layout=st.rig_layout, resolution=st.model_resolution)
+                 if st.model_detections != "none" else None)
         cfg = WorldConfig(trials=st.trials, first_launch_s=st.first_launch_s, gap_s=st.gap_s,
-                          truth_rate_hz=st.truth_rate_hz, with_lidar=st.with_lidar)
+                          truth_rate_hz=st.truth_rate_hz, with_lidar=st.with_lidar, model_rigs=model)
         self.world = World(scenario, self.ctx.rng, cfg, t0=self.ctx.clock.now())
         self.pubs: dict[str, Publisher[s.Message]] = {
             name: self.ctx.bus.publisher(getattr(k, name))
             for name in ("sim_chair_encoders", "sim_chair_imu", "sim_lidar", "sim_arm_feedback", "sim_truth",
                          "trial_events")
         }
+        if self.world.model_rigs is not None:
+            for rig in self.world.model_rigs.ids:
+                self.pubs[f"detection/{rig}"] = self.ctx.bus.publisher(k.detection(rig))  # type: ignore[arg-type]
         self.ctx.bus.subscribe(k.sim_chair_motor, lambda m, key: self.world.on_chair_motor(m))
         self.ctx.bus.subscribe(k.sim_arm_setpoint, lambda m, key: self.world.on_arm_setpoint(m))
         self.ctx.scheduler.call_every(1.0 / st.tick_rate_hz, self.tick)

@@ -49,6 +49,57 @@ class WorldConfig:
     q_ready: tuple[float, ...] = Q_READY
     # The trial ends at the latest this long after launch (a ball rolling about).
     trial_timeout_s: float = 8.0
+    model_rigs: ModelRigsConfig | None = None
+
+
+@dataclass
+class ModelRigsConfig:
+    """Detections drawn from a noise model instead of rendered images (``esther bench table1 --vision model``)."""
+
+    noise: str = "stereo"  # "stereo": the rigs' own anisotropic model; "original": ESTHER's documented one
+    layout: str = "court"  # the rig layout (esther_sim/rigs/*.yaml)
+    resolution: str = "FHD"  # the ZED mode whose focal length and image size the rigs use
+    rate_hz: float = 25.0  # per rig, as ESTHER's Jetsons
+    centroid_px: float = 0.5  # per eye: no smaller than the detector's sub-pixel limit
+
+
+class ModelRigs:
+    """Six simulated rigs measuring the true ball at their own frame times (random phases)."""
+
+    def __init__(self, cfg: ModelRigsConfig, rng: np.random.Generator) -> None:
+        from esther_sim.measure import NoiseSettings, RigGeometry, RigMeasurer
+        from esther_sim.render import load_rigs
+
+        noise = NoiseSettings(model="original" if cfg.noise == "original" else "stereo", centroid_px=cfg.centroid_px)
+        self.period_s = 1.0 / cfg.rate_hz
+        self.rigs: list[RigMeasurer] = []
+        self.next_t: list[float] = []
+        for r in load_rigs(cfg.layout):
+            cam = r.camera(cfg.resolution)
+            geo = RigGeometry(r.id, r.pose, focal_px=cam.fx, baseline_m=r.baseline_m, width_px=cam.size[0],
+                              height_px=cam.size[1])
+            self.rigs.append(RigMeasurer(geo, np.random.default_rng(rng.integers(2**63)), noise))
+            self.next_t.append(float(rng.uniform(0.0, self.period_s)))
+
+    @property
+    def ids(self) -> list[str]:
+        return [m.geo.rig_id for m in self.rigs]
+
+    def advance(self, t: float, flight: BallFlight | None) -> list[s.BallDetection]:
+        out = []
+        for i, m in enumerate(self.rigs):
+            while self.next_t[i] <= t:
+                tc = self.next_t[i]
+                self.next_t[i] += self.period_s
+                if flight is None or tc < flight.t_start:
+                    continue
+                b = flight.state(tc)
+                if b.in_play:
+                    d = m.measure(tc, b.position)
+                    if d is not None:
+                        out.append(d)
+        out.sort(key=lambda d: d.stamp)
+        return out
 
 
 @dataclass
@@ -93,6 +144,8 @@ class World:
         self._moved_frozen: float | None = None
         self.contacts = 0
         self.records: list[TrialRecord] = []
+        self.model_rigs = (ModelRigs(cfg.model_rigs, np.random.default_rng(rng.integers(2**63)))
+                           if cfg.model_rigs is not None else None)
 
     # ------------------------------------------------------------------ inputs
     def on_chair_motor(self, msg: s.ChairMotorCommand) -> None:
@@ -153,6 +206,9 @@ class World:
         face = self.racket_face()
         if self.phase == Phase.WAITING and t >= self.next_launch_t:
             self._launch(self.next_launch_t, out)
+        if self.model_rigs is not None:
+            for d in self.model_rigs.advance(t, self.flight):
+                out.add(f"detection/{d.rig_id}", d)
         if self.flight is not None:
             self._ball(t_prev, t, face, out)
         self._face_prev = face

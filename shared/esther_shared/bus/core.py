@@ -7,6 +7,7 @@ that raises is counted and logged; it never takes the bus down.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -35,8 +36,10 @@ DEFAULT_QUEUE = 1024  # per subscription; beyond it the oldest is dropped and co
 _LOG_EVERY_S = 5.0  # rejected payloads are logged at most once per key per this interval
 
 
+@functools.lru_cache(maxsize=8192)
 def key_matches(expr: str, key: str) -> bool:
-    """Zenoh-style matching: ``*`` is one chunk, ``**`` any number (including none)."""
+    """Zenoh-style matching: ``*`` is one chunk, ``**`` any number (including none). Memoised: the
+    memory bus asks it for every subscriber of every message, always of the same few keys."""
     return _match(expr.split("/"), key.split("/"))
 
 

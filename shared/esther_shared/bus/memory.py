@@ -41,6 +41,7 @@ class MemoryNetwork:
         self.link = link
         self.serialize = serialize
         self._subs: list[_Sub] = []
+        self._by_key: dict[str, list[_Sub]] = {}
         self._servers: list[tuple[str, MemoryBus, Callable[[str, bytes], bytes | None]]] = []
         self._tokens: dict[str, int] = {}
         self._watchers: list[tuple[str, MemoryBus, Callable[[str, bool], None]]] = []
@@ -50,25 +51,42 @@ class MemoryNetwork:
     def bus(self, name: str, scheduler: Scheduler, clock: Clock | None = None) -> MemoryBus:
         return MemoryBus(self, name, scheduler, clock)
 
+    def _matching(self, key: str) -> list[_Sub]:
+        subs = self._by_key.get(key)
+        if subs is None:
+            subs = self._by_key[key] = [s for s in self._subs if key_matches(s.key_expr, key)]
+        return subs
+
+    def add_sub(self, sub: _Sub) -> None:
+        self._subs.append(sub)
+        self._by_key.clear()
+
+    def remove_sub(self, sub: _Sub) -> None:
+        if sub in self._subs:
+            self._subs.remove(sub)
+        self._by_key.clear()
+
     def send(self, sender: MemoryBus, key: str, payload: bytes | BaseModel) -> None:
         if self.on_publish is not None:
             self.on_publish(sender.name, key, payload if isinstance(payload, bytes) else encode(payload))
-        for sub in list(self._subs):
-            if sub.closed or not key_matches(sub.key_expr, key):
+        subs = self._matching(key)
+        if not subs:
+            return
+        # One delay per message: the link from the sender to the router (onward delivery is local).
+        delay = 0.0 if self.link is None else self.link(sender.name, key)
+        if delay is None:
+            return
+        for sub in list(subs):
+            if sub.closed:
                 continue
-            delay = 0.0 if self.link is None or sub.bus is sender else self.link(sender.name, key)
-            if delay is None:
-                continue
-            on_payload = sub.on_payload
+            if delay > 0.0 and sub.bus is not sender:
+                def arrive(sub: _Sub = sub) -> None:
+                    if not sub.closed:
+                        sub.on_payload(key, payload)
 
-            def arrive(sub: _Sub = sub, on_payload: Callable[[str, Payload], None] = on_payload) -> None:
-                if not sub.closed:
-                    on_payload(key, payload)
-
-            if delay > 0.0:
                 sub.bus.scheduler.call_later(delay, arrive)
             else:
-                arrive()
+                sub.on_payload(key, payload)
 
     def set_token(self, key: str, alive: bool) -> None:
         if alive:
@@ -107,12 +125,11 @@ class MemoryBus(Bus):
 
     def _declare_subscriber(self, key_expr: str, on_payload: Callable[[str, Payload], None]) -> Subscription:
         sub = _Sub(key_expr, self, on_payload)
-        self.net._subs.append(sub)
+        self.net.add_sub(sub)
 
         def close() -> None:
             sub.closed = True
-            if sub in self.net._subs:
-                self.net._subs.remove(sub)
+            self.net.remove_sub(sub)
 
         s = Subscription(close)
         self._closers.append(s)

@@ -1,0 +1,186 @@
+"""The simulated match: which services run, with which settings, in the harness or as processes.
+
+One description serves both ``esther sim`` (every service its own process over zenoh, real time)
+and ``esther bench table1`` (the same nodes in the deterministic harness, virtual time).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from esther_shared import schemas as s
+from esther_shared.keys import Keys
+from esther_shared.node import Node, ServiceSettings
+from esther_stack.harness import Harness
+from esther_stack.report import TrialLog
+
+# The chair's pose at the start, as the world puts it (esther_sim.world.WorldConfig.chair_home).
+CHAIR_HOME = (0.0, 0.0, math.pi / 2)
+RIG_IDS = tuple(f"rig{i}" for i in range(1, 7))
+
+
+@dataclass
+class MatchConfig:
+    scenario: str = "court-8m"
+    trials: int = 15
+    seed: int = 0
+    vision: Literal["images", "model"] = "images"
+    noise: Literal["rig", "original"] = "rig"
+    # VGA keeps six rendering and detecting rigs within real time on this 2-core machine.
+    resolution: Literal["2K", "FHD", "HD", "VGA"] = "VGA"
+    rig_rate_hz: float = 25.0
+    # Rigs on Wi-Fi: 40-100 ms from capture to arrival (paper: < 100 ms).
+    latency_min_ms: float = 40.0
+    latency_max_ms: float = 100.0
+    # Rig clocks are synchronised by chrony to a few ms.
+    clock_offset_std_ms: float = 2.0
+    with_lidar: bool = False
+    robot: str = "esther"
+    first_launch_s: float = 5.0
+    gap_s: float = 4.0
+    overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def conditions(self) -> str:
+        vision = (f"rendered {self.resolution} stereo frames detected by the camera-rig pipeline"
+                  if self.vision == "images" else
+                  f"detections from the {'rigs own stereo (0.5 px per eye)' if self.noise == 'rig' else 'original'} "
+                  "noise model")
+        return (f"six rigs at {self.rig_rate_hz:g} Hz, {vision}; {self.latency_min_ms:g}-{self.latency_max_ms:g} ms "
+                f"from capture to arrival; rig calibration errors ~1 cm / 0.2 deg; rig clock offsets "
+                f"~{self.clock_offset_std_ms:g} ms; measured chair limits (1.42 / 1.60 m/s^2) and WAM limits; the "
+                "world's physics (drag, Magnus lift, Cross bounce, racket ACOR) distinct from the fusion's model"
+                + ("" if self.with_lidar else "; LiDAR off (odometry and IMU localization)"))
+
+
+def service_plan(cfg: MatchConfig) -> list[tuple[str, str, dict[str, Any]]]:
+    """(name, service, settings) for every service of the match, rigs included."""
+    bus = {"robot": cfg.robot}
+    model = {"rig": "stereo", "original": "original"}[cfg.noise] if cfg.vision == "model" else "none"
+    plan: list[tuple[str, str, dict[str, Any]]] = [
+        ("sim", "sim", {"bus": bus, "scenario": cfg.scenario, "trials": cfg.trials, "with_lidar": cfg.with_lidar,
+                        "model_detections": model, "first_launch_s": cfg.first_launch_s, "gap_s": cfg.gap_s,
+                        "seed": cfg.seed}),
+    ]
+    if cfg.vision == "images":
+        for rig in RIG_IDS:
+            plan.append((rig, "camera_rig", {"bus": bus, "instance": rig, "seed": cfg.seed,
+                                             "camera": {"type": "sim", "layout": "court", "resolution": cfg.resolution,
+                                                        "fps": cfg.rig_rate_hz}}))
+    x, y, yaw = CHAIR_HOME
+    plan += [
+        ("fusion", "fusion", {"bus": bus}),
+        ("strategizer", "strategizer", {"bus": bus, "chair_yaw_rad": yaw}),
+        ("base_driver", "base_driver", {"bus": bus, "link": {"type": "sim", "rc_switch": "autonomous"},
+                                        "initial_x": x, "initial_y": y, "initial_yaw": yaw,
+                                        "lidar": {"enabled": cfg.with_lidar}}),
+        ("arm_driver", "arm_driver", {"bus": bus, "backend": {"type": "sim"}}),
+    ]
+    for name, _service, settings in plan:
+        for k, v in cfg.overrides.get(name, {}).items():
+            settings[k] = v
+    return plan
+
+
+def node_classes() -> dict[str, type[Node]]:
+    from esther_arm_driver.node import ArmDriverNode
+    from esther_base_driver.node import BaseDriverNode
+    from esther_camera_rig.node import CameraRigNode
+    from esther_fusion.node import FusionNode
+    from esther_sim.node import WorldNode
+    from esther_strategizer.node import StrategizerNode
+
+    return {"sim": WorldNode, "camera_rig": CameraRigNode, "fusion": FusionNode, "strategizer": StrategizerNode,
+            "base_driver": BaseDriverNode, "arm_driver": ArmDriverNode}
+
+
+@dataclass
+class HarnessMatch:
+    harness: Harness
+    log: TrialLog
+    world: Any
+    keys: Keys
+    mode_replies: list[s.ModeReply]
+    wall_s: float = 0.0
+
+
+def plane_x(scenario: str) -> float:
+    from esther_sim.feeder import load_scenario
+
+    return load_scenario(scenario).plane_x_m
+
+
+def build_harness(cfg: MatchConfig) -> HarnessMatch:
+    """Every node of the match on one memory network, in virtual time."""
+    h = Harness(cfg.seed, record=False)
+    h.net.serialize = False  # same messages, handed over as objects: the benchmark's cost is the cores'
+    link_rng = h.rng()
+    lo, hi = cfg.latency_min_ms / 1e3, cfg.latency_max_ms / 1e3
+    keys = Keys(cfg.robot)
+    det_prefix = f"{keys.root}/rig/"
+
+    def link(sender: str, key: str) -> float:
+        return float(link_rng.uniform(lo, hi)) if key.startswith(det_prefix) else 0.0
+
+    h.net.link = link
+    classes = node_classes()
+    offsets = h.rng()
+    world = None
+    log = TrialLog(plane_x(cfg.scenario))
+    obs = h.bus("observer")
+    obs.subscribe(keys.trial_events, lambda m, k: log.on_event(m))
+    obs.subscribe(keys.ball_prediction, lambda m, k: log.on_prediction(m))
+    for name, service, settings in service_plan(cfg):
+        cls = classes[service]
+        st: ServiceSettings = cls.settings_model.model_validate(settings)
+        offset = float(offsets.normal(0.0, cfg.clock_offset_std_ms / 1e3)) if service == "camera_rig" else 0.0
+        node = h.add(cls, st, clock_offset_s=offset)
+        if name == "sim":
+            world = node
+    replies: list[s.ModeReply] = []
+
+    def request_autonomous() -> None:
+        replies.extend(obs.query(keys.mode_request, s.ModeRequest(stamp=h.now, mode=s.RobotMode.AUTONOMOUS,
+                                                                  requester="ops")))
+
+    h.scheduler.call_at(1.0, request_autonomous)
+    return HarnessMatch(h, log, world, keys, replies)
+
+
+def run_harness(cfg: MatchConfig, progress: Callable[[int, int], None] | None = None,
+                max_virtual_s: float | None = None) -> HarnessMatch:
+    m = build_harness(cfg)
+    limit = max_virtual_s if max_virtual_s is not None else cfg.first_launch_s + cfg.trials * 30.0
+    t0 = time.perf_counter()
+    done = 0
+    while m.harness.now < limit and not m.world.done:
+        m.harness.run_for(1.0)
+        n = len(m.log.done())
+        if progress is not None and n != done:
+            progress(n, cfg.trials)
+        done = n
+    m.wall_s = time.perf_counter() - t0
+    m.harness.stop()
+    return m
+
+
+def latency_summary(stats: dict[str, s.ServiceStats], keys: Keys) -> dict[str, Any]:
+    """Achieved rates and latencies, from the services' statistics topics."""
+    out: dict[str, Any] = {}
+    for name, st in sorted(stats.items()):
+        topics = {}
+        for t in st.topics:
+            topics[t.key] = {"direction": t.direction, "rate_hz": round(t.rate_hz, 2), "count": t.count,
+                             "rejected": t.rejected, "latency_p50_ms": t.latency_p50_ms,
+                             "latency_p99_ms": t.latency_p99_ms}
+        out[name] = {"uptime_s": st.uptime_s, "topics": topics}
+    return out
+
+
+def rng_for(seed: int) -> np.random.Generator:
+    return np.random.default_rng(seed)
