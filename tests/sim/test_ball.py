@@ -217,3 +217,13 @@ def test_a_state_set_inside_the_floor_starts_on_it_and_bounces() -> None:
     ev = f.advance(0.5)
     assert ev[0].kind == FlightEventKind.BOUNCE and ev[0].t == 0.0
     assert f.state(0.1).position[2] > court.BALL_RADIUS_M
+
+
+def test_several_plane_crossings_in_one_step_come_in_time_order() -> None:
+    planes = tuple(np.linspace(0.0, 5.0, 26))
+    f = BallFlight(0.0, (6.0, 0.0, 1.0), (-20.0, 0.0, 3.0), (0.0, 0.0, 0.0), hall=FLOOR,
+                   settings=FlightSettings(watch_planes_x=planes))
+    ev = [e for e in f.advance(1.0) if e.kind == FlightEventKind.CROSS_X]
+    assert len(ev) == len(planes)
+    assert [e.t for e in ev] == sorted(e.t for e in ev)
+    assert [e.plane_x for e in ev] == sorted(planes, reverse=True)

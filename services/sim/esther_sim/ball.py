@@ -91,7 +91,7 @@ class FlightEvent:
     detail: str = ""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BallSnapshot:
     t: float
     position: Vec
@@ -132,15 +132,25 @@ class _Segment:
     y0: np.ndarray
     Q: np.ndarray  # 9 x 4
     t1: float
+    rows: list[tuple[float, float, float, float, float]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        hq = (self.h * self.Q).tolist()
+        self.rows = [(y, *q) for y, q in zip(self.y0.tolist(), hq, strict=True)]
 
     def at(self, t: float) -> np.ndarray:
         th = (t - self.t0) / self.h
         return self.y0 + self.h * (self.Q @ np.array([th, th * th, th**3, th**4]))
 
+    def values(self, t: float) -> list[float]:
+        """The state at ``t`` as 9 floats (plain Python: cheaper than numpy for one point)."""
+        th = (t - self.t0) / self.h
+        return [y + th * (a + th * (b + th * (c + th * d))) for y, a, b, c, d in self.rows]
+
     def comp(self, t: float, i: int) -> float:
         th = (t - self.t0) / self.h
-        q = self.Q[i]
-        return float(self.y0[i] + self.h * th * (q[0] + th * (q[1] + th * (q[2] + th * q[3]))))
+        y, a, b, c, d = self.rows[i]
+        return y + th * (a + th * (b + th * (c + th * d)))
 
 
 def _vec(a: Floats) -> Vec:
@@ -187,6 +197,7 @@ class BallFlight:
         self._dead_at: float | None = None
         self._dead_state: np.ndarray | None = None
         self._tape_hits = 0
+        self._last_seg = 0
         self.set_state(t, position, velocity, spin)
 
     # --- public API
@@ -229,7 +240,10 @@ class BallFlight:
 
     def advance(self, t_target: float) -> list[FlightEvent]:
         """Integrate up to ``t_target`` at least; return the events at times <= ``t_target`` not yet returned."""
-        self._extend(t_target)
+        if t_target > self._t:
+            self._extend(t_target)
+        if not self._pending or self._pending[0].t > t_target:
+            return []
         out = [e for e in self._pending if e.t <= t_target]
         self._pending = [e for e in self._pending if e.t > t_target]
         return out
@@ -238,17 +252,22 @@ class BallFlight:
         """The ball at ``t`` (integrating on if needed, without consuming events)."""
         if t < self._t_begin:
             raise ValueError(f"time {t} is before the flight's start {self._t_begin}")
-        self._extend(t)
+        if t > self._t:
+            self._extend(t)
         if self._dead_at is not None and t >= self._dead_at:
             assert self._dead_state is not None
             p = self._dead_state
-            return BallSnapshot(t, _vec(p[:3]), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), False)
-        if not self._segs or t >= self._segs[-1].t1:
-            y = self._y
+            return BallSnapshot(t, (float(p[0]), float(p[1]), float(p[2])), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), False)
+        segs = self._segs
+        if not segs or t >= segs[-1].t1:
+            y = self._y.tolist()
         else:
-            i = max(bisect.bisect_right(self._t0s, t) - 1, 0)
-            y = self._segs[i].at(t)
-        return BallSnapshot(t, _vec(y[:3]), _vec(y[3:6]), _vec(y[6:9]), True)
+            i = self._last_seg
+            if not (i < len(segs) and segs[i].t0 <= t < segs[i].t1):
+                i = max(bisect.bisect_right(self._t0s, t) - 1, 0)
+                self._last_seg = i
+            y = segs[i].values(t)
+        return BallSnapshot(t, (y[0], y[1], y[2]), (y[3], y[4], y[5]), (y[6], y[7], y[8]), True)
 
     def run(self, t_end: float) -> list[FlightEvent]:
         """All events up to ``t_end`` (convenience for benchmarks and tests)."""
@@ -301,7 +320,10 @@ class BallFlight:
                 self._die(self._t, FlightEventKind.TIMEOUT, "max_flight_s")
                 break
             seg = self._step()
+            n = len(self._pending)
             self._handle(seg)
+            if len(self._pending) > n + 1:  # several events in one step: keep them in time order
+                self._pending.sort(key=lambda e: e.t)
 
     def _push(self, seg: _Segment) -> None:
         self._segs.append(seg)
