@@ -71,9 +71,8 @@ def test_autonomous_only_on_request_and_reach_time() -> None:
         elif not ok:
             arrive = None
     t_min = bang_bang_time(1.0, CHAIR.accel_mps2, CHAIR.decel_mps2, CHAIR.v_max_mps)
-    # The 1.1x target is not met through the simulated ODrive's lag (see the README and
-    # `esther bench base`); this guards the present figure (~1.33x) against regressions.
-    assert arrive is not None and arrive <= 1.45 * t_min
+    # Against the full measured limits (the plan uses 90% of them, see BaseDriverSettings).
+    assert arrive is not None and arrive <= 1.1 * t_min
     assert r.modes[-1].mode == s.RobotMode.AUTONOMOUS
     assert len(r.states) >= 100 * 3.5  # >= 100 Hz
     assert r.node.link is not None and r.node.link.counters.rejected() == 0

@@ -46,9 +46,12 @@ class BaseDriverSettings(ServiceSettings):
     # control feeds the ODrive's velocity loop a staircase whose steps peak its acceleration above
     # the plan's (and above the tyres' grip).
     control_rate_hz: float = Field(default=250.0, gt=0.0, le=1000.0)
-    # Time constant of the wheels' response to a velocity command (the ODrive's velocity loop on
-    # the loaded chair, ~3 Hz bandwidth): the planner leads the estimated pose by it.
-    actuator_lag_s: float = Field(default=0.09, ge=0.0, le=0.5)
+    # Time constant of the wheels' response to a velocity setpoint (the ODrive's velocity loop on the
+    # loaded chair, ~3 Hz bandwidth): the commands lead the plan by its inverse (feed-forward).
+    actuator_lag_s: float = Field(default=0.05, ge=0.0, le=0.5)
+    # The planner plans from the estimated pose advanced by this: the path from a command to the
+    # wheels (up to one firmware loop, 4 ms, and one control tick, 4 ms) plus the filter's own lag.
+    plan_lead_s: float = Field(default=0.01, ge=0.0, le=0.5)
     state_rate_hz: float = Field(default=100.0, ge=100.0, le=1000.0)
     # A goal older than this (no update from the strategizer) stops the chair.
     goal_timeout_ms: float = Field(default=300.0, gt=0.0)
@@ -56,12 +59,13 @@ class BaseDriverSettings(ServiceSettings):
     link_timeout_ms: float = Field(default=100.0, gt=0.0)
     link_retry_s: float = Field(default=1.0, gt=0.0)
     # The chair's measured limits (paper): 1.42 m/s^2 speeding up, 1.60 m/s^2 braking, 4.34 m/s the
-    # fastest it was driven. Plans use 88% of the accelerations: traction varies along the court (up
-    # to 5% below nominal) and the ODrive's velocity loop, fed a 250 Hz staircase, peaks ~8% above
-    # the plan's acceleration; a plan nearer the limit spins or locks the wheels in the simulated
+    # fastest it was driven. Plans use 90% of the accelerations: traction varies along the court (up
+    # to 5% below nominal) and the ODrive's velocity loop, fed a 250 Hz staircase of feed-forward
+    # setpoints, peaks ~4% above the plan's acceleration; a plan nearer the limit spins or locks the
+    # wheels in the simulated
     # chair, which costs more time (sliding rubber grips ~15% less) and corrupts the wheel odometry.
-    accel_mps2: float = Field(default=0.88 * CHAIR.accel_mps2, gt=0.0)
-    decel_mps2: float = Field(default=0.88 * CHAIR.decel_mps2, gt=0.0)
+    accel_mps2: float = Field(default=0.9 * CHAIR.accel_mps2, gt=0.0)
+    decel_mps2: float = Field(default=0.9 * CHAIR.decel_mps2, gt=0.0)
     speed_mps: float = Field(default=CHAIR.v_max_mps, gt=0.0)
     yaw_rate_rps: float = Field(default=CHAIR.omega_max_rps, gt=0.0)
     # The chair with the arm folded fits a circle of this radius about its centre.
@@ -334,20 +338,36 @@ class BaseDriverNode(Node):
             left, right = self.planner.stop_now()
             self.blocked = False
         else:
-            # Plan from where the chair will be once the ODrive's velocity loop has caught up with the
-            # last command (a Smith-predictor-like lead): planning from the lagging pose brakes late.
+            # Plan from where the chair will be after the residual lag of the wheels (a
+            # Smith-predictor-like lead; small once the feed-forward below cancels the ODrive's lag).
             x, y, yaw = self.ekf.pose
-            lag = self.st.actuator_lag_s
+            lead = self.st.plan_lead_s
             v_c, w_c = self.planner.state.v, self.planner.state.omega
-            pose = (x + v_c * lag * math.cos(yaw), y + v_c * lag * math.sin(yaw), yaw + w_c * lag)
+            pose = (x + v_c * lead * math.cos(yaw), y + v_c * lead * math.sin(yaw), yaw + w_c * lead)
             goal = self._goal_now(now)
             limit = None
             if goal is not None:
                 limit = free_distance(pose[:2], (goal.x, goal.y), self.st.footprint_radius_m, self.cmap,
                                       self.obstacles.points)
                 self.blocked = limit < math.hypot(goal.x - pose[0], goal.y - pose[1]) - 1e-6
-            left, right = self.planner.step(pose, goal, dt, travel_limit_m=limit)
+            prev = self.planner.wheels
+            ref = self.planner.step(pose, goal, dt, travel_limit_m=limit)
+            left, right = self._feedforward(prev, ref, dt)
         self._send(left, right)
+
+    def _feedforward(self, prev: tuple[float, float], ref: tuple[float, float], dt: float) -> tuple[float, float]:
+        """Commands that bring a first-order velocity loop from ``prev`` to ``ref`` in one tick.
+
+        The planner's wheel speeds are what the chair should do (they respect the limits); the
+        ODrive's loop lags its setpoint by ``actuator_lag_s``, so the setpoint leads by the inverse of
+        that lag: u = (ref - e*prev) / (1 - e), e = exp(-dt/lag). Clamped to the top speed.
+        """
+        lag = self.st.actuator_lag_s
+        if lag <= 0.0:
+            return ref
+        e = math.exp(-dt / lag)
+        top = self.limits.speed_mps
+        return tuple(max(-top, min(top, (r - e * p) / (1.0 - e))) for p, r in zip(prev, ref, strict=True))  # type: ignore[return-value]
 
     # --- outputs
     def publish_state(self) -> None:

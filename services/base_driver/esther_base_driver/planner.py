@@ -265,7 +265,7 @@ class Planner:
                     w_next = self._turn(heading_err, dt)
         half = 0.5 * lim.track_m
         want = (v_next - w_next * half, v_next + w_next * half)
-        self.wheels = limit_wheels(self.wheels, want, lim, dt, keep_speed=st.phase == "drive")
+        self.wheels = limit_wheels(self.wheels, want, lim, dt, keep_speed=st.phase in ("drive", "align"))
         st.v = 0.5 * (self.wheels[0] + self.wheels[1])
         st.omega = (self.wheels[1] - self.wheels[0]) / lim.track_m
         return self.wheels
