@@ -227,3 +227,14 @@ def test_several_plane_crossings_in_one_step_come_in_time_order() -> None:
     assert len(ev) == len(planes)
     assert [e.t for e in ev] == sorted(e.t for e in ev)
     assert [e.plane_x for e in ev] == sorted(planes, reverse=True)
+
+
+def test_wind_pushes_the_ball_downwind_and_sidespin_curves_it() -> None:
+    calm = BallFlight(0.0, (0.0, 0.0, 1.0), (15.0, 0.0, 4.0), (0.0, 0.0, 0.0))
+    windy = BallFlight(0.0, (0.0, 0.0, 1.0), (15.0, 0.0, 4.0), (0.0, 0.0, 0.0), air=Air(wind_mps=(0.0, 5.0, 0.0)))
+    assert calm.state(1.0).position[1] == pytest.approx(0.0, abs=1e-12)
+    assert windy.state(1.0).position[1] > 0.2
+    # Spin about +z on a ball going +x: omega x v points +y.
+    curl = BallFlight(0.0, (0.0, 0.0, 1.0), (15.0, 0.0, 4.0), (0.0, 0.0, 200.0))
+    assert curl.state(1.0).position[1] > 0.2
+    assert curl.state(1.0).spin[2] == pytest.approx(200.0 * math.exp(-1.0 / curl.ball.spin_decay_s), rel=1e-6)
