@@ -240,7 +240,7 @@ def run_trials(launches: int, seed: int = 0, scenario: str = "court-8m", interva
     h.add(ArmDriverNode)
     h.run_for(0.05)
     rig.autonomous()
-    h.run_for(1.0)
+    h.run_for(0.3)
     feeder = Feeder(sc, np.random.default_rng(seed))
     for _ in range(launches):
         t0 = h.now + 0.01

@@ -1,0 +1,118 @@
+"""The strategizer's decisions: when it acts, what it publishes, why it refuses, when it freezes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from esther_shared import schemas as s
+from esther_shared import wam
+from esther_strategizer.core import StrategizerCore, chair_travel_time
+
+I3 = ((1e-4, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e-4))
+Z3 = ((0.0, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e-4))
+
+
+def core(mode: s.RobotMode = s.RobotMode.AUTONOMOUS, chair_y: float = 0.0) -> StrategizerCore:
+    c = StrategizerCore()
+    c.on_mode(s.ModeState(stamp=0.0, mode=mode, source="test"), 0.0)
+    c.on_base_state(s.BaseState(stamp=0.0, x=0.0, y=chair_y, yaw=math.pi / 2, v=0.0, omega=0.0, pose_covariance=I3,
+                                mode=mode))
+    c.on_arm_state(s.ArmState(stamp=0.0, q=tuple(c.ready_q), qd=(0.0,) * 7, status=s.ArmStatus.HOLDING, plan_id=0))
+    return c
+
+
+def pred(now: float, *, y: float = -1.1, z: float = 1.35, t_cross: float = 2.0, confident: bool = True,
+         flight: int = 1) -> s.BallPrediction:
+    return s.BallPrediction(stamp=now, flight_id=flight, plane_x=0.0, crosses=True, t_cross=t_cross, t_cross_std=0.01,
+                            point=(0.0, y, z), covariance=Z3, velocity=(-7.0, 0.1, -1.0), bounces_before=1,
+                            confident=confident)
+
+
+def test_acts_only_in_autonomous_mode_on_fresh_confident_predictions() -> None:
+    idle = core(s.RobotMode.MANUAL)
+    assert idle.on_prediction(pred(1.0), 1.0).command is None
+    c = core()
+    assert c.on_prediction(pred(1.0, confident=False), 1.0).command is None
+    stale = c.on_prediction(pred(0.5), 1.0)
+    assert stale.command is None and any("stale" in m for m, _ in stale.events)
+    out = c.on_prediction(pred(1.0), 1.0)
+    assert out.command is not None and out.plan is not None and out.goal is not None
+    assert out.plan.status == s.PlanStatus.PLANNED and out.plan.racket_speed >= 10.0
+    # The trajectory it sends keeps every limit and meets the ball at the planned point and time.
+    k = wam.Knots(np.array([p.t for p in out.command.points]), np.array([p.q for p in out.command.points]),
+                  np.array([p.qd for p in out.command.points]), np.array([p.qdd for p in out.command.points]))
+    assert wam.check_knots(k) == ""
+    q, _, _ = k.evaluate(out.plan.t_contact - out.command.start)
+    chair = (out.goal.x, out.goal.y, out.goal.yaw)
+    np.testing.assert_allclose(wam.racket_face(q, chair).centre, out.plan.contact_point, atol=1e-6)
+    assert out.plan.t_trigger == out.plan.t_contact - 0.5718475073313782
+    assert any(m == "stroke planned" and f["why"] == "first plan" for m, f in out.events)
+
+
+def test_replans_only_when_the_prediction_moves_and_freezes_before_the_trigger() -> None:
+    c = core()
+    first = c.on_prediction(pred(1.0), 1.0)
+    assert c.on_prediction(pred(1.01, y=-1.1005), 1.01).command is None  # 0.5 mm: not worth a replan
+    moved = c.on_prediction(pred(1.02, y=-1.13), 1.02)
+    assert moved.command is not None and moved.plan.plan_id == first.plan.plan_id + 1
+    assert "moved 3.0 cm" in moved.plan.reason
+    assert moved.command.start == 1.02 + c.cfg.command_lead_s
+    t_trig = moved.plan.t_trigger
+    frozen = c.tick(t_trig - c.cfg.replan_cutoff_s - c.cfg.command_lead_s + 1e-6)
+    assert frozen.plan is not None and frozen.plan.status == s.PlanStatus.FROZEN
+    assert c.on_prediction(pred(t_trig - 0.01, y=-1.2), t_trig - 0.01).command is None
+    trig = c.tick(t_trig + 1e-6)
+    assert trig.plan is not None and trig.plan.status == s.PlanStatus.TRIGGERED
+
+
+def test_refusals_carry_their_reason() -> None:
+    c = core()
+    low = c.on_prediction(pred(1.0, z=0.7), 1.0)
+    assert low.plan.status == s.PlanStatus.REFUSED and "below the minimum" in low.plan.reason
+    assert low.command is None
+    far = core(chair_y=3.0).on_prediction(pred(1.0, y=-1.1, t_cross=2.0), 1.0)
+    assert far.plan.status == s.PlanStatus.REFUSED and "chair needs" in far.plan.reason
+    assert far.goal is not None  # it still drives toward the ball: later predictions may make it
+
+
+def test_moves_early_toward_the_balls_lateral_position() -> None:
+    c = core()
+    ball = s.BallState(stamp=0.2, flight_id=4, position=(7.5, -0.8, 1.4), velocity=(-7.0, 0.0, 3.0), lift=(0, 0, 0),
+                       position_covariance=I3, velocity_covariance=I3, bounced=False, detections=2)
+    out = c.on_ball_state(ball, 0.2)
+    assert out.goal is not None and out.goal.flight_id == 4
+    # The chair goes where the racket's nominal contact lands on the ball's lateral position.
+    assert out.goal.y == -0.8 - c.nominal_offset[1]
+    assert any("early move" in m for m, _ in out.events)
+    assert c.on_ball_state(ball.model_copy(update={"stamp": 0.21}), 0.21).goal is None  # unchanged
+
+
+def test_arm_refusal_drops_the_plan_and_leaving_autonomous_brakes() -> None:
+    c = core()
+    out = c.on_prediction(pred(1.0), 1.0)
+    pid = out.plan.plan_id
+    c.on_arm_state(s.ArmState(stamp=1.03, q=tuple(c.ready_q), qd=(0.0,) * 7, status=s.ArmStatus.REFUSED,
+                              plan_id=pid, reason="x"))
+    assert c.active is None
+    c.on_prediction(pred(1.1), 1.1)
+    stop = c.on_mode(s.ModeState(stamp=1.2, mode=s.RobotMode.MANUAL, source="rc"), 1.2)
+    assert stop.command is not None and c.active is None
+    assert not np.any(stop.command.points[-1].qd)
+
+
+def test_returns_to_the_ready_pose_after_the_swing() -> None:
+    c = core()
+    q_away = c.ready_q + 0.3
+    c.on_arm_state(s.ArmState(stamp=0.0, q=tuple(q_away), qd=(0.0,) * 7, status=s.ArmStatus.HOLDING, plan_id=0))
+    out = c.tick(0.5)
+    assert out.command is not None
+    np.testing.assert_allclose(out.command.points[-1].q, c.ready_q, atol=1e-9)
+    assert c.tick(0.6).command is None  # not re-sent while it is on its way
+
+
+def test_chair_travel_time() -> None:
+    # 0.71 m from rest to rest at 1.42 / 1.60 m/s^2 (the paper's "0.71 m" is from a standing start, 1 s).
+    assert chair_travel_time(0.71, 1.42, 1.60, 2.0) < 1.5
+    assert chair_travel_time(4.0, 1.42, 1.60, 2.0) > 4.0 / 2.0
