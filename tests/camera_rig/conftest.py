@@ -114,3 +114,47 @@ def conf_path(tmp_path: Path) -> Path:
 @pytest.fixture
 def drawer() -> Drawer:
     return Drawer("VGA")
+
+
+def write_recording(folder: Path, drawer: Drawer, balls_at: Callable[[float], list[np.ndarray]], n: int, *,
+                    fps: float = 30.0, t0: float = 100.0) -> list[float]:
+    """Side-by-side PNGs named by their capture stamp (s), as `esther record` would leave them."""
+    folder.mkdir(parents=True, exist_ok=True)
+    stamps = []
+    for k in range(n):
+        t = round(t0 + k / fps, 6)
+        left, right = drawer.pair(balls_at(t))
+        cv2.imwrite(str(folder / f"{t:.6f}.png"), np.hstack([left, right]))
+        stamps.append(t)
+    return stamps
+
+
+def write_rig_config(folder: Path, drawer: Drawer, source: Path, conf: Path, res: str = "VGA") -> Path:
+    """A rig config for a recording: replay camera, the ZED file, extrinsics = the drawer's pose."""
+    import yaml
+
+    from esther_camera_rig.config import Extrinsics, write_extrinsics
+
+    ext = folder / "rig1.extrinsics.yaml"
+    write_extrinsics(ext, Extrinsics.from_pose("rig1", drawer.pose))
+    cfg = folder / "rig1.yaml"
+    cfg.write_text(yaml.safe_dump({
+        "instance": "rig1",
+        "camera": {"type": "replay", "source": str(source), "resolution": res, "fps": 30.0},
+        "calibration_file": str(conf), "extrinsics_file": str(ext)}))
+    return cfg
+
+
+def ball_path(t: float) -> list[np.ndarray]:
+    """A ball crossing the drawer's default view 2-3 m away (6-9 px radius at VGA), after 100.3 s."""
+    if t < 100.3:
+        return []
+    u = t - 100.3
+    return [np.array([3.0 - 1.5 * u, -0.6 + 1.2 * u, 1.0 + 0.5 * u])]
+
+
+@pytest.fixture
+def tools() -> dict[str, object]:
+    """Helpers for tests (conftest modules cannot be imported under --import-mode=importlib)."""
+    return {"Drawer": Drawer, "write_conf": write_conf, "write_recording": write_recording,
+            "write_rig_config": write_rig_config, "ball_path": ball_path}

@@ -66,9 +66,6 @@ def load_box_layout(path: Path | str) -> BoxLayout:
     return BoxLayout(size, corners)
 
 
-_SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
-
-
 def make_tag_detector() -> Any:
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
@@ -82,14 +79,66 @@ def detect_tags(detector: Any, image: Image) -> dict[int, F64]:
     if ids is None:
         return out
     for c, i in zip(corners, ids.reshape(-1), strict=True):
-        pts: Any = np.asarray(c, dtype=np.float32).reshape(-1, 1, 2)
-        # CORNER_REFINE_APRILTAG leaves corners ~0.5 px off OpenCV's pixel-centre convention (measured
-        # on rendered tags against their true projection); a gradient-based refinement in a window
-        # a little smaller than a bit cell removes that bias and halves the scatter.
-        side = float(np.linalg.norm(pts[1, 0] - pts[0, 0]))
-        win = int(np.clip(side / 10.0, 2, 5))
-        pts = cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), _SUBPIX)
-        out[int(i)] = pts.reshape(4, 2).astype(float)
+        pts = np.asarray(c, dtype=float).reshape(4, 2)
+        refined = refine_tag_corners(gray, pts)
+        out[int(i)] = pts if refined is None else refined
+    return out
+
+
+def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5) -> F64 | None:
+    """Corners as intersections of the four outer edges, each fitted to its sub-pixel edge points.
+
+    CORNER_REFINE_APRILTAG leaves corners ~0.5 px off OpenCV's pixel-centre convention (measured
+    on rendered tags against their true projection) and corner detectors are biased on the
+    blurred L-shaped corners of a tag. An edge's 50% crossing between the black border and the
+    white margin is unbiased under symmetric blur, and a line through many of them averages noise.
+    """
+    g = np.asarray(gray, dtype=np.float32)
+    side = float(np.mean([np.linalg.norm(corners[(k + 1) % 4] - corners[k]) for k in range(4)]))
+    cell = side / 8.0  # tag36h11: 6x6 data bits inside a one-cell black border
+    if cell < 1.5:
+        return None
+    offs = np.arange(-0.75 * cell, 0.75 * cell + 1e-9, 0.25, dtype=np.float32)
+    lines = []
+    for k in range(4):
+        c0, c1 = corners[k], corners[(k + 1) % 4]
+        L = float(np.linalg.norm(c1 - c0))
+        d = (c1 - c0) / L
+        n = np.array([d[1], -d[0]])  # outward for cv2.aruco's clockwise corner order
+        s = np.arange(0.15 * L, 0.85 * L, step_px)
+        base = c0[None, :] + s[:, None] * d[None, :]
+        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :]
+        prof = cv2.remap(g, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+        inner = offs < -0.35 * cell
+        outer = offs > 0.35 * cell
+        dark = prof[:, inner].mean(axis=1)
+        light = prof[:, outer].mean(axis=1)
+        ok = light - dark > 20.0
+        mid = (dark + light) / 2.0
+        found = []
+        for j in np.nonzero(ok)[0]:
+            row = prof[j] - mid[j]
+            cross = np.nonzero((row[:-1] < 0) & (row[1:] >= 0))[0]
+            if len(cross) != 1:
+                continue
+            a = int(cross[0])
+            t = offs[a] + (offs[a + 1] - offs[a]) * (-row[a]) / (row[a + 1] - row[a])
+            found.append(base[j] + t * n)
+        if len(found) < 4:
+            return None
+        line = cv2.fitLine(np.asarray(found, np.float32), cv2.DIST_L2, 0, 0.01, 0.01).reshape(4)
+        lines.append(line)
+    out = np.zeros((4, 2))
+    for k in range(4):
+        # Corner k lies on edge k-1 (ending at it) and edge k (starting from it).
+        (vx1, vy1, x1, y1), (vx2, vy2, x2, y2) = lines[k - 1], lines[k]
+        A = np.array([[vx1, -vx2], [vy1, -vy2]], dtype=float)
+        if abs(np.linalg.det(A)) < 1e-6:
+            return None
+        u = np.linalg.solve(A, np.array([x2 - x1, y2 - y1], dtype=float))
+        out[k] = (x1 + u[0] * vx1, y1 + u[0] * vy1)
+    if np.max(np.linalg.norm(out - corners, axis=1)) > max(2.0, 0.5 * cell):
+        return None  # the fit wandered: keep the detector's corners
     return out
 
 
