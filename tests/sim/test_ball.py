@@ -238,3 +238,10 @@ def test_wind_pushes_the_ball_downwind_and_sidespin_curves_it() -> None:
     curl = BallFlight(0.0, (0.0, 0.0, 1.0), (15.0, 0.0, 4.0), (0.0, 0.0, 200.0))
     assert curl.state(1.0).position[1] > 0.2
     assert curl.state(1.0).spin[2] == pytest.approx(200.0 * math.exp(-1.0 / curl.ball.spin_decay_s), rel=1e-6)
+
+
+def test_set_state_ahead_of_the_integration_keeps_the_flight_up_to_then() -> None:
+    f = BallFlight(0.0, (0.0, 0.0, 2.0), (5.0, 0.0, 0.0), (0.0, 0.0, 0.0), ball=NO_AIR, hall=FLOOR)
+    f.set_state(0.3, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert f.state(0.2).position == pytest.approx((1.0, 0.0, 2.0 - 0.5 * G * 0.04), abs=1e-9)
+    assert f.state(0.3).position == pytest.approx((1.0, 1.0, 1.0))

@@ -22,7 +22,7 @@ import enum
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import brentq
@@ -219,6 +219,8 @@ class BallFlight:
         """Continue the flight from a new state at ``t`` (racket contact); forget what came after ``t``."""
         if t < self._t_begin:
             raise ValueError(f"cannot set the state at {t} before the flight's start {self._t_begin}")
+        if t > self._t:
+            self._extend(t)  # the flight up to t stays queryable
         keep = bisect.bisect_left(self._t0s, t)
         del self._segs[keep:]
         del self._t0s[keep:]
@@ -450,6 +452,3 @@ class BallFlight:
             self._pending.append(FlightEvent(FlightEventKind.TAPE, t_cut, p_in, v_in, v_out, w_in, w_in,
                                              detail="cord"))
 
-
-def with_params(ball: BallParams, **changes: float) -> BallParams:
-    return replace(ball, **changes)
