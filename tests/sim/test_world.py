@@ -68,13 +68,26 @@ def test_chair_follows_motor_commands() -> None:
     assert abs(st.v) < 1e-3
 
 
+def test_feeding_waits_for_autonomous_mode() -> None:
+    w = World(load_scenario("court-8m"), np.random.default_rng(1),
+              WorldConfig(trials=1, first_launch_s=1.0, with_lidar=False, wait_for_autonomous=True))
+    w.advance(5.0)
+    assert w.launch is None
+    w.on_mode(s.ModeState(stamp=5.0, mode=s.RobotMode.AUTONOMOUS, source="ops"), 5.0)
+    w.advance(5.9)
+    assert w.launch is None
+    w.advance(6.1)
+    assert w.launch is not None and abs(w.launch.t - 6.0) < 1e-9
+
+
 def test_world_node_in_the_harness_is_deterministic() -> None:
     def run(seed: int) -> tuple[bytes, list[s.TrialEvent]]:
         h = Harness(seed)
         events: list[s.TrialEvent] = []
         obs = h.bus("observer")
         obs.subscribe(obs_keys(h).trial_events, lambda m, k: events.append(m))
-        h.add(WorldNode, WorldSettings(trials=2, first_launch_s=0.5, gap_s=0.5, with_lidar=False))
+        h.add(WorldNode, WorldSettings(trials=2, first_launch_s=0.5, gap_s=0.5, with_lidar=False,
+                                       wait_for_autonomous=False))
         h.run_until(12.0)
         log = h.event_log()
         h.stop()

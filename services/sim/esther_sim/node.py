@@ -28,6 +28,8 @@ class WorldSettings(ServiceSettings):
     model_detections: Literal["none", "stereo", "original"] = "none"
     model_resolution: Literal["2K", "FHD", "HD", "VGA"] = "FHD"
     rig_layout: str = Field(default="court", description="rig layout name or YAML path")
+    # The feeder waits for the robot: launches start first_launch_s after autonomous mode is on.
+    wait_for_autonomous: bool = True
 
 
 class WorldNode(Node):
@@ -41,7 +43,8 @@ class WorldNode(Node):
         model = (ModelRigsConfig(noise=st.model_detections, layout=st.rig_layout, resolution=st.model_resolution)
                  if st.model_detections != "none" else None)
         cfg = WorldConfig(trials=st.trials, first_launch_s=st.first_launch_s, gap_s=st.gap_s,
-                          truth_rate_hz=st.truth_rate_hz, with_lidar=st.with_lidar, model_rigs=model)
+                          truth_rate_hz=st.truth_rate_hz, with_lidar=st.with_lidar, model_rigs=model,
+                          wait_for_autonomous=st.wait_for_autonomous)
         self.world = World(scenario, self.ctx.rng, cfg, t0=self.ctx.clock.now())
         self.pubs: dict[str, Publisher[s.Message]] = {
             name: self.ctx.bus.publisher(getattr(k, name))
@@ -53,6 +56,7 @@ class WorldNode(Node):
                 self.pubs[f"detection/{rig}"] = self.ctx.bus.publisher(k.detection(rig))  # type: ignore[arg-type]
         self.ctx.bus.subscribe(k.sim_chair_motor, lambda m, key: self.world.on_chair_motor(m))
         self.ctx.bus.subscribe(k.sim_arm_setpoint, lambda m, key: self.world.on_arm_setpoint(m))
+        self.ctx.bus.subscribe(k.mode, lambda m, key: self.world.on_mode(m, self.ctx.clock.now()))
         self.ctx.scheduler.call_every(1.0 / st.tick_rate_hz, self.tick)
 
     def tick(self) -> None:

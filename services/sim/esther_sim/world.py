@@ -50,6 +50,8 @@ class WorldConfig:
     # The trial ends at the latest this long after launch (a ball rolling about).
     trial_timeout_s: float = 8.0
     model_rigs: ModelRigsConfig | None = None
+    # Feed only while the robot is in autonomous mode (the operator's go), first_launch_s after it.
+    wait_for_autonomous: bool = False
 
 
 @dataclass
@@ -131,6 +133,8 @@ class World:
         self.referee = Referee(scenario)
         self.phase = Phase.WAITING
         self.next_launch_t = t0 + cfg.first_launch_s
+        # With a robot that must be ready first, feeding waits for autonomous mode (see on_mode).
+        self.feeding = not cfg.wait_for_autonomous
         self.flight: BallFlight | None = None
         self.launch: Launch | None = None
         self.trials_done = 0
@@ -150,6 +154,15 @@ class World:
     # ------------------------------------------------------------------ inputs
     def on_chair_motor(self, msg: s.ChairMotorCommand) -> None:
         self.chair.command_msg(msg)
+
+    def on_mode(self, msg: s.ModeState, now: float) -> None:
+        """The feeder feeds while the robot is autonomous; the ball in the air finishes its trial."""
+        if not self.config.wait_for_autonomous:
+            return
+        autonomous = msg.mode == s.RobotMode.AUTONOMOUS
+        if autonomous and not self.feeding and self.phase == Phase.WAITING:
+            self.next_launch_t = max(self.next_launch_t, now + self.config.first_launch_s)
+        self.feeding = autonomous
 
     def on_arm_setpoint(self, msg: s.ArmSetpoint) -> None:
         self.arm.set_reference(msg.stamp, msg.q, msg.qd, msg.qdd)
@@ -204,7 +217,7 @@ class World:
         else:
             self.arm.advance_to(t)
         face = self.racket_face()
-        if self.phase == Phase.WAITING and t >= self.next_launch_t:
+        if self.phase == Phase.WAITING and self.feeding and t >= self.next_launch_t:
             self._launch(self.next_launch_t, out)
         if self.model_rigs is not None:
             for d in self.model_rigs.advance(t, self.flight):

@@ -2,5 +2,4 @@
 
 COMMAND_MODULES: tuple[str, ...] = (
     "bench_bus", "record", "bench_feeder", "rig", "bench_chair", "fusion", "stroke", "base",
-    "bench_render",
-)
+    "bench_render", "match")
