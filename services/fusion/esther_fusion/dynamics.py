@@ -3,12 +3,12 @@
 State ``x`` (9): position p (m), velocity v (m/s), spin w (rad/s), world frame.
 
     dp/dt = v
-    dv/dt = g - k_drag |v| v + k_lift (w x v)
+    dv/dt = g - k_drag |v| v + k_lift / (1 + 2 S) (w x v),   S = r |w| / |v|
     dw/dt = 0
 
-Drag is ``-k_drag |v| v``: each component opposes the motion. Lift is the Magnus force with a
-constant lift slope (C_L proportional to the spin parameter), so ``w`` is an *effective* spin: the
-one that explains the observed curvature. The bounce (ball centre reaching ``radius`` above the
+Drag is ``-k_drag |v| v``: each component opposes the motion. Lift is the Magnus force with
+C_L = S / (1 + 2 S) (REFERENCE.md) along w x v, so ``w`` is the spin that explains the observed
+curvature. The bounce (ball centre reaching ``radius`` above the
 ground while falling) is an instantaneous map with uncertain restitution and friction; the
 Jacobians through it carry the saltation term for the state-dependent bounce time.
 
@@ -42,8 +42,8 @@ class BallModel:
     gravity: float = 9.81
     # 0.5 rho A C_d / m with C_d 0.507 (Cross & Lindsey free-flight value), 1/m.
     k_drag: float = 0.5 * _RHO * _AREA * 0.507 / _M
-    # 0.5 rho A r (C_L/S) / m with C_L/S ~ 1/(1+2S) ~ 0.5 at S ~ 0.5 (20 rev/s at 8 m/s), per rad.
-    k_lift: float = 0.5 * _RHO * _AREA * _R * 0.5 / _M
+    # 0.5 rho A r / m: the lift is k_lift (C_L/S) (w x v) with C_L = S / (1 + 2 S), S = r|w|/|v|.
+    k_lift: float = 0.5 * _RHO * _AREA * _R / _M
     radius: float = _R
     # Bounce (Cross 2002/2005): v_z+ = -e v_z-; friction (coefficient mu, at most mu times the
     # normal impulse) acts against the contact point's slip c = v_t + w x (0, 0, -r); a ball whose
@@ -66,11 +66,17 @@ class BallModel:
         return np.diag([self.restitution_std**2, self.friction_std**2, self.grip_share_std**2])
 
 
+def _lift_factor(s: float, w: float, r: float) -> float:
+    """C_L / S = 1 / (1 + 2 S) with S = r |w| / |v|, written as |v| / (|v| + 2 r |w|)."""
+    return s / (s + 2.0 * r * w) if s > 1e-9 else 0.0
+
+
 def _f(x: list[float], m: BallModel) -> list[float]:
     """dx/dt on plain floats (numpy's per-call overhead would dominate a 9-vector)."""
     _, _, _, vx, vy, vz, wx, wy, wz = x
-    kd = m.k_drag * math.sqrt(vx * vx + vy * vy + vz * vz)
-    kl = m.k_lift
+    s = math.sqrt(vx * vx + vy * vy + vz * vz)
+    kd = m.k_drag * s
+    kl = m.k_lift * _lift_factor(s, math.sqrt(wx * wx + wy * wy + wz * wz), m.radius)
     return [
         vx, vy, vz,
         -kd * vx + kl * (wy * vz - wz * vy),
@@ -92,7 +98,9 @@ _A0[0, 3] = _A0[1, 4] = _A0[2, 5] = 1.0
 def _jac(x: list[float], m: BallModel) -> F64:
     _, _, _, vx, vy, vz, wx, wy, wz = x
     s = math.sqrt(vx * vx + vy * vy + vz * vz)
-    k, kl = m.k_drag, m.k_lift
+    w = math.sqrt(wx * wx + wy * wy + wz * wz)
+    r = m.radius
+    k, kl = m.k_drag, m.k_lift * _lift_factor(s, w, r)
     # d(-k |v| v)/dv = -k (|v| I + v v^T / |v|); d(w x v)/dv = [w]x; d(w x v)/dw = -[v]x
     q = k / s if s > 1e-9 else 0.0
     ks = k * s
@@ -102,6 +110,13 @@ def _jac(x: list[float], m: BallModel) -> F64:
         [-q * vy * vx + kl * wz, -ks - q * vy * vy, -q * vy * vz - kl * wx, -kl * vz, 0.0, kl * vx],
         [-q * vz * vx - kl * wy, -q * vz * vy + kl * wx, -ks - q * vz * vz, kl * vy, -kl * vx, 0.0],
     ]
+    if s > 1e-9 and w > 1e-9:  # the lift factor's own dependence on |v| and |w|
+        d = (s + 2.0 * r * w) ** 2
+        gv = m.k_lift * 2.0 * r * w / (d * s)  # d(k f)/dv = gv * v
+        gw = -m.k_lift * 2.0 * r * s / (d * w)  # d(k f)/dw = gw * w
+        c = np.array([wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx])
+        A[3:6, 3:6] += np.outer(c, gv * np.array([vx, vy, vz]))
+        A[3:6, 6:9] += np.outer(c, gw * np.array([wx, wy, wz]))
     return A
 
 

@@ -19,11 +19,11 @@ H[0, 0] = H[1, 1] = H[2, 2] = 1.0
 
 @dataclass(frozen=True)
 class NoiseModel:
-    # White acceleration noise: what the model misses (drag and lift laws, ~0.1 m/s^2), m^2/s^3.
-    # Larger values hide the lift of a 20 rev/s spin (0.6 m/s^2) in noise and slow its estimate.
-    accel_psd: float = 0.01
-    # Random walk of the effective spin, (rad/s)^2/s: spin decays slowly in flight (time constant s).
-    spin_psd: float = 10.0
+    # White acceleration noise: what the model misses (the ball's own drag and lift coefficients,
+    # ~5% of 1.3 m/s^2, and the rigs' position-dependent calibration errors), m^2/s^3.
+    accel_psd: float = 0.05
+    # Random walk of the spin, (rad/s)^2/s: spin decays slowly in flight (time constant seconds).
+    spin_psd: float = 50.0
     # Longest RK4 step: the flight's time scale (1 / (k_drag |v|) ~ 5 s) makes 20 ms very accurate.
     max_step_s: float = 0.02
 

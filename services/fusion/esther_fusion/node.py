@@ -6,6 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from esther_fusion.dynamics import deriv
 from esther_fusion.settings import FusionSettings
 from esther_fusion.tracker import Fix, Fusion
 from esther_shared import schemas as s
@@ -38,7 +39,8 @@ def ball_state(fusion: Fusion, t: float) -> s.BallState | None:
         return None
     tr, g, bounced = got
     x = g.x
-    lift = fusion.model.k_lift * np.cross(x[6:9], x[3:6])
+    lift = deriv(x, fusion.model)[3:6] - np.array([0.0, 0.0, -fusion.model.gravity])
+    lift = lift + fusion.model.k_drag * float(np.linalg.norm(x[3:6])) * x[3:6]  # remove the drag
     return s.BallState(
         stamp=max(t, tr.t), flight_id=tr.flight_id, position=_vec3(x[:3]), velocity=_vec3(x[3:6]),
         lift=_vec3(lift), position_covariance=_mat3(g.P[:3, :3]), velocity_covariance=_mat3(g.P[3:6, 3:6]),
