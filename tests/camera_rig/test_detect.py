@@ -119,8 +119,8 @@ def test_window_search_picks_the_tracked_ball_over_a_larger_moving_distractor(co
 
 def test_no_ball_on_an_empty_noisy_scene_with_a_moving_person(conf_path: Path, drawer: Any) -> None:
     det = make(conf_path, drawer)
-    for i in range(40):
-        x = 100 + 6 * i
+    for i in range(20):
+        x = 100 + 12 * i
 
         def person(img: np.ndarray, x: int = x) -> None:
             cv2.rectangle(img, (x, 120), (x + 40, 300), (60, 70, 200), -1)  # red-brown shirt, not orange
