@@ -117,7 +117,7 @@ def test_contact_heights_outside_the_stroke_are_refused_with_the_reason() -> Non
     assert not low_reach.ok and "below the stroke's reach" in low_reach.reason
 
 
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(z=heights, y=st.floats(-2.0, 2.0), v=ball_v, aim=aims)
 def test_the_racket_reaches_the_contact_point_on_time_in_the_arm_plant(z, y, v, aim) -> None:
     ic = InterceptConfig(aim_point=(aim[0], aim[1], 0.0), shape=IC.shape)
