@@ -101,17 +101,13 @@ class BallSnapshot:
 
 
 # Dormand-Prince 5(4) tableau and its dense output (Shampine's c6 choice), as in Hairer & Wanner.
-_C = np.array([0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0])
-_A = [
-    np.array([]),
-    np.array([1 / 5]),
-    np.array([3 / 40, 9 / 40]),
-    np.array([44 / 45, -56 / 15, 32 / 9]),
-    np.array([19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729]),
-    np.array([9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656]),
-]
-_B = np.array([35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84])
-_E = np.array([-71 / 57600, 0.0, 71 / 16695, -71 / 1920, 17253 / 339200, -22 / 525, 1 / 40])
+_A21 = 1 / 5
+_A31, _A32 = 3 / 40, 9 / 40
+_A41, _A42, _A43 = 44 / 45, -56 / 15, 32 / 9
+_A51, _A52, _A53, _A54 = 19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729
+_A61, _A62, _A63, _A64, _A65 = 9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656
+_B1, _B3, _B4, _B5, _B6 = 35 / 384, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84  # _B2 = 0
+_E1, _E3, _E4, _E5, _E6, _E7 = -71 / 57600, 71 / 16695, -71 / 1920, 17253 / 339200, -22 / 525, 1 / 40
 _P = np.array([
     [1.0, -8048581381 / 2820520608, 8663915743 / 2820520608, -12715105075 / 11282082432],
     [0.0, 0.0, 0.0, 0.0],
@@ -198,6 +194,7 @@ class BallFlight:
         self._dead_state: np.ndarray | None = None
         self._tape_hits = 0
         self._last_seg = 0
+        self._fsal: list[float] | None = None  # f at the current state, from the last step
         self.set_state(t, position, velocity, spin)
 
     # --- public API
@@ -235,6 +232,7 @@ class BallFlight:
         self._dead_at = None
         self._dead_state = None
         self._tape_hits = 0
+        self._fsal = None
 
     def apply_impulse(self, t: float, delta_velocity: Floats, delta_spin: Floats = (0.0, 0.0, 0.0)) -> None:
         s = self.state(t)
@@ -277,9 +275,10 @@ class BallFlight:
 
     # --- internals
 
-    def _f(self, y: np.ndarray) -> np.ndarray:
+    def _f(self, y: list[float]) -> list[float]:
+        """d/dt of (position, velocity, spin), plain floats (numpy costs more than it saves on 9 numbers)."""
         self.nfev += 1
-        _, _, _, vx, vy, vz, wx, wy, wz = y.tolist()
+        _, _, _, vx, vy, vz, wx, wy, wz = y
         ux, uy, uz = vx - self._wind[0], vy - self._wind[1], vz - self._wind[2]
         u = math.sqrt(ux * ux + uy * uy + uz * uz)
         d = self._kd * u
@@ -292,28 +291,38 @@ class BallFlight:
             f = self._kl * rw * u * u / (u + 2.0 * rw) / cn
             ax, ay, az = ax + f * cx, ay + f * cy, az + f * cz
         dk = -self._decay
-        return np.array([vx, vy, vz, ax, ay, az, dk * wx, dk * wy, dk * wz])
+        return [vx, vy, vz, ax, ay, az, dk * wx, dk * wy, dk * wz]
 
     def _step(self) -> _Segment:
-        """One accepted Dormand-Prince step from (self._t, self._y)."""
+        """One accepted Dormand-Prince step from (self._t, self._y); first-same-as-last reuses f(y1)."""
         s = self.settings
-        y0 = self._y
-        K = np.empty((7, 9))
-        K[0] = self._f(y0)
-        scale0 = s.atol + s.rtol * np.abs(y0)
+        y0 = self._y.tolist()
+        k1 = self._fsal if self._fsal is not None else self._f(y0)
+        f = self._f
         while True:
             h = min(self._h, s.max_step_s)
-            for i in range(1, 6):
-                K[i] = self._f(y0 + h * (_A[i] @ K[:i]))
-            y1 = y0 + h * (_B @ K[:6])
-            K[6] = self._f(y1)
-            err = h * (_E @ K) / np.maximum(scale0, s.atol + s.rtol * np.abs(y1))
-            en = math.sqrt(float(err @ err) / 9.0)
+            k2 = f([y + h * (_A21 * a) for y, a in zip(y0, k1, strict=True)])
+            k3 = f([y + h * (_A31 * a + _A32 * b) for y, a, b in zip(y0, k1, k2, strict=True)])
+            k4 = f([y + h * (_A41 * a + _A42 * b + _A43 * c) for y, a, b, c in zip(y0, k1, k2, k3, strict=True)])
+            k5 = f([y + h * (_A51 * a + _A52 * b + _A53 * c + _A54 * d)
+                    for y, a, b, c, d in zip(y0, k1, k2, k3, k4, strict=True)])
+            k6 = f([y + h * (_A61 * a + _A62 * b + _A63 * c + _A64 * d + _A65 * e)
+                    for y, a, b, c, d, e in zip(y0, k1, k2, k3, k4, k5, strict=True)])
+            y1 = [y + h * (_B1 * a + _B3 * c + _B4 * d + _B5 * e + _B6 * g)
+                  for y, a, c, d, e, g in zip(y0, k1, k3, k4, k5, k6, strict=True)]
+            k7 = f(y1)
+            en2 = 0.0
+            for ya, yb, a, c, d, e, g, q in zip(y0, y1, k1, k3, k4, k5, k6, k7, strict=True):
+                err = h * (_E1 * a + _E3 * c + _E4 * d + _E5 * e + _E6 * g + _E7 * q)
+                sc = s.atol + s.rtol * max(abs(ya), abs(yb))
+                en2 += (err / sc) ** 2
+            en = math.sqrt(en2 / 9.0)
             if en <= 1.0:
-                fac = 10.0 if en == 0.0 else min(10.0, 0.9 * en ** -0.2)
-                self._h = h * fac
+                self._h = h * (10.0 if en == 0.0 else min(10.0, 0.9 * en ** -0.2))
                 self.steps += 1
-                return _Segment(self._t, h, y0.copy(), K.T @ _P, self._t + h)
+                self._fsal = k7
+                K = np.array([k1, k2, k3, k4, k5, k6, k7])
+                return _Segment(self._t, h, np.array(y0), K.T @ _P, self._t + h)
             self._h = h * max(0.2, 0.9 * en ** -0.2)
 
     def _extend(self, t_target: float) -> None:
@@ -417,6 +426,7 @@ class BallFlight:
             self._push(seg)
             self._t, self._y = t1, y1
             return
+        self._fsal = None  # the state changes at the contact
         seg.t1 = t_cut
         self._push(seg)
         yc = seg.at(t_cut)
