@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 F64 = NDArray[np.float64]
 N_STATE = 9
 I9 = np.eye(N_STATE)
+MIDPOINT_MAX_S = 0.01  # steps up to this use the explicit midpoint rule, longer ones RK4
 
 # Air density 1.225 kg/m^3 (sea-level standard), ball radius 0.0335 m, mass 0.0575 kg (REFERENCE.md).
 _RHO = 1.225
@@ -127,6 +128,24 @@ def jacobian(x: F64, m: BallModel) -> F64:
 
 def _axpy(a: float, d: list[float], x: list[float]) -> list[float]:
     return [xi + a * di for xi, di in zip(x, d, strict=True)]
+
+
+def midpoint(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64, F64 | None]:
+    """One explicit-midpoint step and its Jacobian, for the filter's short steps (<= 10 ms).
+
+    Its local error, h^3 times the ball's jerk (~2 m/s^3) over 6, is ~1e-7 m at 7 ms: a thousand
+    times below any rig's noise, for half the cost of RK4.
+    """
+    xl = x.tolist()
+    k1 = _f(xl, m)
+    hh = 0.5 * h
+    xm = [xl[i] + hh * k1[i] for i in range(N_STATE)]
+    k2 = _f(xm, m)
+    x1 = np.array([xl[i] + h * k2[i] for i in range(N_STATE)])
+    if not with_jacobian:
+        return x1, None
+    hA = h * _jac(xm, m)
+    return x1, I9 + hA + 0.5 * (hA @ hA)
 
 
 def rk4(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64, F64 | None]:
@@ -242,19 +261,20 @@ class StepResult:
 
 def step(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> StepResult:
     """Advance ``h`` seconds, bouncing if the ball centre reaches ``radius`` while falling."""
-    x1, J = rk4(x, h, m, with_jacobian)
+    x1, J = midpoint(x, h, m, with_jacobian) if h <= MIDPOINT_MAX_S else rk4(x, h, m, with_jacobian)
     z0 = x[2] - m.ground_z
     z1 = x1[2] - m.ground_z
     if not (z1 < 0.0 and x1[5] < 0.0 and z0 >= 0.0):
         return StepResult(x1, J, False, float("nan"), None)
     tau = _hermite_root(z0, x[5], z1, x1[5], h)
-    xa, Ja = rk4(x, tau, m, with_jacobian)
+    xa, Ja = midpoint(x, tau, m, with_jacobian) if tau <= MIDPOINT_MAX_S else rk4(x, tau, m, with_jacobian)
     if xa[5] < 0.0:  # land exactly on the surface (first order in the tiny residual)
         dt = -(xa[2] - m.ground_z) / xa[5]
         xa = xa + deriv(xa, m) * dt
         tau += dt
     xb, G, Gp = bounce_map(xa, m, with_jacobian=with_jacobian)
-    xc, Jb = rk4(xb, max(h - tau, 0.0), m, with_jacobian)
+    rest = max(h - tau, 0.0)
+    xc, Jb = midpoint(xb, rest, m, with_jacobian) if rest <= MIDPOINT_MAX_S else rk4(xb, rest, m, with_jacobian)
     if not with_jacobian:
         return StepResult(xc, None, True, tau, None)
     assert Ja is not None and Jb is not None

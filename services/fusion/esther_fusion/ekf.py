@@ -13,6 +13,7 @@ import numpy as np
 
 from esther_fusion.dynamics import F64, N_STATE, BallModel, deriv, process_noise, rk4, step
 
+_IP, _IV, _IW = np.arange(3), np.arange(3, 6), np.arange(6, 9)
 H = np.zeros((3, N_STATE))
 H[0, 0] = H[1, 1] = H[2, 2] = 1.0
 
@@ -41,13 +42,19 @@ def predict(g: Gaussian, dt: float, model: BallModel, noise: NoiseModel) -> tupl
         return Gaussian(x.copy(), P.copy()), 0
     n = max(1, math.ceil(dt / noise.max_step_s - 1e-9))
     h = dt / n
-    Q = process_noise(h, noise.accel_psd, noise.spin_psd)
+    qa, qb, qc = noise.accel_psd * h**3 / 3.0, noise.accel_psd * h * h / 2.0, noise.accel_psd * h
+    qd = noise.spin_psd * h
     bounces = 0
     for _ in range(n):
         r = step(x, h, model)
         assert r.J is not None
         x = r.x
-        P = r.J @ P @ r.J.T + Q
+        P = r.J @ P @ r.J.T
+        P[_IP, _IP] += qa  # + process_noise(h, ...), added in place: the same Q, no 9x9 build
+        P[_IP, _IV] += qb
+        P[_IV, _IP] += qb
+        P[_IV, _IV] += qc
+        P[_IW, _IW] += qd
         if r.bounced:
             bounces += 1
             assert r.bounce_noise is not None

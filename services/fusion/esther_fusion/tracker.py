@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -224,10 +224,14 @@ def _learn_bias(state: TrackState, fix: Fix, prior: Gaussian, clock: F64, cfg: T
     W = inv3(R_raw + prior.P[:3, :3] + clock)
     if W is None:
         return
-    A = _bias_jacobian(fix)
     y = fix.z - prior.x[:3]
     old = state.rig_bias.get(fix.rig_id)
-    N0, s0 = old if old is not None else (_bias_prior(cfg, fix), np.zeros(6))
+    if fix.ray is None:  # a constant bias (3): the floor is its prior
+        N3, s3 = old if old is not None and len(old[1]) == 3 else (np.eye(3) / fix.floor, np.zeros(3))
+        state.rig_bias[fix.rig_id] = (N3 + W, s3 + W @ y)
+        return
+    A = _bias_jacobian(fix)
+    N0, s0 = old if old is not None and len(old[1]) == 6 else (_bias_prior(cfg, fix), np.zeros(6))
     AtW = A.T @ W
     state.rig_bias[fix.rig_id] = (N0 + AtW @ A, s0 + AtW @ y)
 
@@ -248,7 +252,12 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
         clock = (cfg.rig_clock_std_s**2) * np.outer(v, v)
         z, R = fix.z, fix.R + clock
         info = state.rig_bias.get(fix.rig_id) if cfg.self_calibrate and fix.floor > 0.0 else None
-        if info is not None:
+        if info is not None and len(info[1]) == 3:  # a constant bias: its own 3x3 information
+            Cb = inv3(info[0])
+            if Cb is not None:
+                z = fix.z - Cb @ info[1]
+                R = fix.R + Cb + ((cfg.rig_bias_residual - 1.0) * fix.floor) * np.eye(3) + clock
+        elif info is not None:
             C = np.linalg.inv(info[0])
             A = _bias_jacobian(fix)
             R_raw = fix.R - fix.floor * np.eye(3)
@@ -307,15 +316,16 @@ class Limits:
 
 def validate(fix: Fix, lim: Limits) -> str | None:
     """Why the fix is unusable, or None."""
-    z, R = fix.z, fix.R
-    if z.shape != (3,) or R.shape != (3, 3):
+    if fix.z.shape != (3,) or fix.R.shape != (3, 3):
         return "shape"
-    if not (math.isfinite(fix.stamp) and np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+    z = fix.z.tolist()
+    (a, b, c), (b2, d, e), (c2, e2, f) = rows = fix.R.tolist()
+    if not (math.isfinite(fix.stamp) and all(math.isfinite(v) for v in z)
+            and all(math.isfinite(v) for row in rows for v in row)):
         return "not finite"
     if not (lim.x_range_m[0] <= z[0] <= lim.x_range_m[1] and lim.y_range_m[0] <= z[1] <= lim.y_range_m[1]
             and lim.z_range_m[0] <= z[2] <= lim.z_range_m[1]):
         return "position outside the court volume"
-    (a, b, c), (b2, d, e), (c2, e2, f) = R.tolist()
     if max(abs(b - b2), abs(c - c2), abs(e - e2)) > 1e-9 * max(1.0, a, d, f):
         return "covariance not symmetric"
     if max(a, d, f) > lim.max_var_m2:
@@ -414,7 +424,11 @@ class Fusion:
                     u = -u
                 self._rays[fix.rig_id] = u
                 ray = fix.depth * u
-        return replace(fix, R=fix.R + floor * np.eye(3), floor=floor, ray=ray)
+        R = fix.R.copy()
+        R[0, 0] += floor
+        R[1, 1] += floor
+        R[2, 2] += floor
+        return Fix(fix.rig_id, fix.seq, fix.stamp, fix.z, R, fix.depth, floor, ray)
 
     def _prune(self) -> None:
         cut = self.newest - self.cfg.history_s
