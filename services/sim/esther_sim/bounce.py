@@ -126,7 +126,6 @@ class FitCase:
 # mean launch (8.01 m/s at 48 deg from 1.35 m, aimed at the nominal contact point) flat, with 10 rev/s
 # of topspin and with 10 rev/s of backspin (a ball machine's gentle setting); for the lab floor,
 # lab-launcher's mean launch (6.79 m/s at 45 deg from 1.3 m). The balls arrive steeply (~58 deg).
-_REV = 2.0 * math.pi
 FIT_CONDITIONS: dict[str, tuple[FitCase, ...]] = {
     "indoor_hard": (
         FitCase("flat", (-4.50, -0.64, -7.43), (0.0, 0.0, 0.0), (0.49, 0.54, 0.71)),
