@@ -124,8 +124,9 @@ class FitCase:
 
 # Incoming conditions (simulated, see tests/sim/test_bounce_fit.py): the first bounce of court-8m's
 # mean launch (8.01 m/s at 48 deg from 1.35 m, aimed at the nominal contact point) flat, with 10 rev/s
-# of topspin and with 10 rev/s of backspin (a ball machine's gentle setting); for the lab floor,
-# lab-launcher's mean launch (6.79 m/s at 45 deg from 1.3 m). The balls arrive steeply (~58 deg).
+# of topspin and with 10 rev/s of backspin at launch (a ball machine's gentle setting; ~7.5 rev/s
+# left at the bounce); for the lab floor, a flat 6.79 m/s launch at 45 deg from lab-launcher's
+# release point (1.3 m high, 7.5 m out). The balls arrive steeply (~58 deg below the horizontal).
 FIT_CONDITIONS: dict[str, tuple[FitCase, ...]] = {
     "indoor_hard": (
         FitCase("flat", (-4.50, -0.64, -7.43), (0.0, 0.0, 0.0), (0.49, 0.54, 0.71)),
