@@ -105,19 +105,25 @@ def _jac(x: list[float], m: BallModel) -> F64:
     # d(-k |v| v)/dv = -k (|v| I + v v^T / |v|); d(w x v)/dv = [w]x; d(w x v)/dw = -[v]x
     q = k / s if s > 1e-9 else 0.0
     ks = k * s
+    # and the lift factor's own dependence: d(k_l f)/dv = gv v, d(k_l f)/dw = gw w, times (w x v)
+    cx, cy, cz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx
+    if s > 1e-9 and w > 1e-9:
+        d = (s + 2.0 * r * w) ** 2
+        gv = m.k_lift * 2.0 * r * w / (d * s)
+        gw = -m.k_lift * 2.0 * r * s / (d * w)
+    else:
+        gv = gw = 0.0
+    ax, ay, az = gv * cx, gv * cy, gv * cz
+    bx, by, bz = gw * cx, gw * cy, gw * cz
     A = _A0.copy()
     A[3:6, 3:9] = [
-        [-ks - q * vx * vx, -q * vx * vy - kl * wz, -q * vx * vz + kl * wy, 0.0, kl * vz, -kl * vy],
-        [-q * vy * vx + kl * wz, -ks - q * vy * vy, -q * vy * vz - kl * wx, -kl * vz, 0.0, kl * vx],
-        [-q * vz * vx - kl * wy, -q * vz * vy + kl * wx, -ks - q * vz * vz, kl * vy, -kl * vx, 0.0],
+        [-ks - q * vx * vx + ax * vx, -q * vx * vy - kl * wz + ax * vy, -q * vx * vz + kl * wy + ax * vz,
+         bx * wx, kl * vz + bx * wy, -kl * vy + bx * wz],
+        [-q * vy * vx + kl * wz + ay * vx, -ks - q * vy * vy + ay * vy, -q * vy * vz - kl * wx + ay * vz,
+         -kl * vz + by * wx, by * wy, kl * vx + by * wz],
+        [-q * vz * vx - kl * wy + az * vx, -q * vz * vy + kl * wx + az * vy, -ks - q * vz * vz + az * vz,
+         kl * vy + bz * wx, -kl * vx + bz * wy, bz * wz],
     ]
-    if s > 1e-9 and w > 1e-9:  # the lift factor's own dependence on |v| and |w|
-        d = (s + 2.0 * r * w) ** 2
-        gv = m.k_lift * 2.0 * r * w / (d * s)  # d(k f)/dv = gv * v
-        gw = -m.k_lift * 2.0 * r * s / (d * w)  # d(k f)/dw = gw * w
-        c = np.array([wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx])
-        A[3:6, 3:6] += np.outer(c, gv * np.array([vx, vy, vz]))
-        A[3:6, 6:9] += np.outer(c, gw * np.array([wx, wy, wz]))
     return A
 
 
