@@ -118,7 +118,9 @@ def test_frame_shape_and_side_by_side(noisy: StereoRenderer) -> None:
 
 
 def test_static_ball_centroid_matches_projection(noisy: StereoRenderer, rig: SimRig) -> None:
-    for dist, toward in ((3.0, (2.5, 0.0, 1.3)), (4.5, (-3.0, 1.0, 0.8))):
+    # At 3 m the ball is ~6.5 px in radius at HD: enough pixels that a binary mask's moments are
+    # not dominated by its quantization. Different image positions and backgrounds.
+    for dist, toward in ((3.0, (2.5, 0.0, 1.3)), (3.0, (-3.0, 1.0, 0.8)), (3.0, (-1.0, 0.5, 2.5))):
         p = at_distance(rig, dist, toward)
         proj = noisy.project_ball(p)
         assert proj is not None

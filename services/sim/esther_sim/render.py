@@ -41,8 +41,8 @@ _MODES: dict[str, tuple[int, tuple[int, int]]] = {
 }
 BALL_BGR = (0.12, 0.62, 1.0)  # orange felt: hue ~34 deg (OpenCV H ~17), saturation ~0.88
 # Felt scatters light from the hall's many fixtures nearly uniformly: the ball is shaded more
-# softly than the hard, flat surfaces (top ~1.02, underside ~0.88 of the court's brightness).
-BALL_AMBIENT, BALL_DIFFUSE = 0.88, 0.14
+# softly than the hard, flat surfaces (top ~1.02, underside ~0.90 of the court's brightness).
+BALL_AMBIENT, BALL_DIFFUSE = 0.90, 0.12
 _UNDISTORT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
 
 
@@ -303,8 +303,12 @@ class _EyeView:
 
 _CACHE: OrderedDict[str, tuple[_EyeView, _EyeView]] = OrderedDict()
 _CACHE_SIZE = 12
-_BANKS: dict[tuple[int, int], F32] = {}
-_BANK_PAD = 64
+# Frame noise: NOISE_FRAMES pre-scaled noise fields per renderer, each with half the variance of the
+# sensor's noise at the static scene's pixel values; a frame adds two different ones (30 pairs), in
+# 8-bit arithmetic without overflow: the static image keeps NOISE_HEADROOM_DN from 0 and 255 and
+# each field is clipped to +-NOISE_HEADROOM_DN / 2 (3.8 sigma for sigma 3 DN).
+NOISE_FRAMES = 6
+NOISE_HEADROOM_DN = 16
 
 
 def _illumination(cam: CameraModel, light: Lighting) -> F32:
@@ -460,21 +464,9 @@ def _static_views(rig: SimRig, resolution: str, options: SceneOptions) -> tuple[
     return views
 
 
-def _noise_bank(h: int, w: int) -> F32:
-    """Unit Gaussian noise a little larger than a frame, shared by renderers of that size; each
-    frame reads it at a random offset (and flip), so consecutive frames get independent noise."""
-    bank = _BANKS.get((h, w))
-    if bank is None:
-        rng = np.random.default_rng(20231)
-        bank = rng.standard_normal((h + _BANK_PAD, w + _BANK_PAD, 3), dtype=np.float32)
-        _BANKS[(h, w)] = bank
-    return bank
-
-
 def clear_cache() -> None:
-    """Forget the traced static views and noise banks (memory)."""
+    """Forget the traced static views (memory)."""
     _CACHE.clear()
-    _BANKS.clear()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -503,11 +495,20 @@ class StereoRenderer:
         self.scene = scene if scene is not None else SceneOptions()
         self.noise = noise
         self.views = _static_views(rig, self.resolution, self.scene)
-        h, w = self.height, self.width
-        self._lit = np.ascontiguousarray(np.concatenate([v.lit for v in self.views], axis=1))
-        self._static_u8 = np.clip(np.rint(self._lit), 0, 255).astype(np.uint8)
-        self._sigma = self._sigma_of(self._lit)
-        self._bank = _noise_bank(h, 2 * w) if noise else None
+        lit = np.concatenate([v.lit for v in self.views], axis=1)
+        if noise:
+            lo, hi = NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN
+            self._static_u8 = np.clip(np.rint(lit), lo, hi).astype(np.uint8)
+            half = (self._sigma_of(lit) / math.sqrt(2.0)).astype(np.float32)
+            lim = NOISE_HEADROOM_DN // 2
+            nrng = np.random.default_rng([seed, 7919])
+            # int8 fields viewed as uint8: adding them wraps modulo 256, which is exact integer
+            # addition while the true sum stays in 0..255 (guaranteed by the headroom).
+            self._noise = [np.clip(np.rint(nrng.standard_normal(half.shape, dtype=np.float32) * half), -lim, lim)
+                           .astype(np.int8).view(np.uint8) for _ in range(NOISE_FRAMES)]
+        else:
+            self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
+            self._noise = []
 
     # -- geometry --------------------------------------------------------------------------
 
@@ -572,14 +573,13 @@ class StereoRenderer:
         exp = self.rig.exposure_ms / 1000.0 if exposure_s is None else float(exposure_s)
         if not math.isfinite(exp) or exp < 0:
             raise ValueError(f"exposure must be a non-negative time, not {exposure_s!r}")
-        h, w = self.height, self.width
-        if self._bank is not None:
-            dy, dx = (int(v) for v in self.rng.integers(0, _BANK_PAD + 1, 2))
-            noise = self._bank[dy:dy + h, dx:dx + 2 * w]
-            frame = np.asarray(cv2.add(cv2.multiply(noise, self._sigma), self._lit, dtype=cv2.CV_8U), dtype=np.uint8)
+        if self._noise:
+            i, j = (int(v) for v in self.rng.choice(len(self._noise), 2, replace=False))
+            frame = np.add(self._static_u8, self._noise[i])
+            np.add(frame, self._noise[j], out=frame)
         else:
-            noise = None
             frame = self._static_u8.copy()
+        noise = bool(self._noise)
 
         ball_samples: list[F64] = []
         if ball_at is not None:
@@ -642,7 +642,7 @@ class StereoRenderer:
         return x0, y0, x1, y1
 
     def _composite(self, frame: U8, e: int, view: _EyeView, t: float, *, ball: list[F64], n_samples: int,
-                   distractors: Sequence[Distractor], noise: F32 | None) -> None:
+                   distractors: Sequence[Distractor], noise: bool) -> None:
         items: list[tuple[Distractor | None, tuple[int, int, int, int]]] = []
         ball_box = self._bbox(view, np.array(ball), BALL_RADIUS_M) if ball else None
         for dis in distractors:
@@ -656,7 +656,7 @@ class StereoRenderer:
                                   box=(x0, y0, x1, y1), noise=noise)
 
     def _composite_patch(self, frame: U8, e: int, view: _EyeView, t: float, *, ball: list[F64], n_samples: int,
-                         group: list[Distractor | None], box: tuple[int, int, int, int], noise: F32 | None) -> None:
+                         group: list[Distractor | None], box: tuple[int, int, int, int], noise: bool) -> None:
         x0, y0, x1, y1 = box
         sl = (slice(y0, y1), slice(x0, x1))
         lit = view.lit[sl].astype(np.float64)
@@ -679,9 +679,10 @@ class StereoRenderer:
                 self._blend(lit, depth, net, t_hit=t_hit, cov=np.isfinite(t_hit).astype(float),
                             col_acc=col * illum, opaque=True)
         xs = slice(x0 + e * self.width, x1 + e * self.width)
-        if noise is not None:
-            n = noise[y0:y1, xs].astype(np.float64)
-            out = lit + n * self._sigma_of(lit.astype(np.float32))
+        if noise:
+            # The patch's noise at its own (composited) values, drawn afresh.
+            n = self.rng.standard_normal(lit.shape)
+            out = np.clip(lit, NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN) + n * self._sigma_of(lit.astype(np.float32))
         else:
             out = lit
         frame[y0:y1, xs] = np.clip(np.rint(out), 0, 255).astype(np.uint8)
@@ -707,58 +708,40 @@ class StereoRenderer:
     def _ball_coverage(self, view: _EyeView, o: F64, dirs: F64, ball: list[F64], *, n_samples: int,
                        depth: F64, origin: tuple[int, int]) -> tuple[F64, F64, F64]:
         """Mean coverage, premultiplied colour and distance of the ball over the exposure, on the
-        patch whose top-left pixel is ``origin``."""
+        patch (whose top-left pixel is ``origin``), all time samples at once."""
+        del origin
         shp = dirs.shape[:2]
-        cov = np.zeros(shp)
-        col = np.zeros((*shp, 3))
-        t_min = np.full(shp, np.inf)
-        albedo = 255.0 * np.asarray(BALL_BGR)
         centres = np.array(ball)
-        pc = view.pose.inverse().apply(centres)
-        front = pc[:, 2] > BALL_RADIUS_M * 1.5
-        if not front.any():
-            return cov, col, t_min
-        px = np.full((len(ball), 2), np.nan)
-        pr, _ = cv2.projectPoints(pc[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), view.cam.K, view.cam.dist)
-        px[front] = pr.reshape(-1, 2)
+        v = centres - o  # (K, 3)
+        D = np.linalg.norm(v, axis=1)
+        keep = D > BALL_RADIUS_M * 1.01
+        if not keep.any():
+            return np.zeros(shp), np.zeros((*shp, 3)), np.full(shp, np.inf)
+        v, D, centres = v[keep], D[keep], centres[keep]
+        u = v / D[:, None]
         # Pixels per radian near the ball: antialiasing works on the angular distance to the silhouette.
-        mid = pc[len(ball) // 2]
+        mid = view.pose.inverse().apply(centres[len(centres) // 2])
         ppr = view.cam.fx / max(1.0 + float(np.sum((mid[:2] / max(mid[2], 1e-3)) ** 2)), 1.0)
-        h, w = shp
-        for c, p_px, ok in zip(centres, px, front, strict=True):
-            if not ok:
-                continue
-            v = c - o
-            D = float(np.linalg.norm(v))
-            alpha_ang = math.asin(min(BALL_RADIUS_M / D, 1.0))
-            rad = alpha_ang * ppr * 1.3 + 3.0
-            u0 = int(max(0, math.floor(p_px[0] - rad) - origin[0]))
-            u1 = int(min(w, math.ceil(p_px[0] + rad) + 1 - origin[0]))
-            v0 = int(max(0, math.floor(p_px[1] - rad) - origin[1]))
-            v1 = int(min(h, math.ceil(p_px[1] + rad) + 1 - origin[1]))
-            if u1 <= u0 or v1 <= v0:
-                continue
-            sub = (slice(v0, v1), slice(u0, u1))
-            dd = dirs[sub]
-            u = v / D
-            cosang = dd @ u
-            sinang = np.linalg.norm(np.cross(dd, u), axis=2)
-            ang = np.arctan2(sinang, cosang)
-            k = np.clip((alpha_ang - ang) * ppr + 0.5, 0.0, 1.0)
-            b = cosang * D
-            disc = b * b - (D * D - BALL_RADIUS_M**2)
-            t_hit = b - np.sqrt(np.maximum(disc, 0.0))
-            k = np.where((t_hit < depth[sub]) & (cosang > 0), k, 0.0)
-            if not k.any():
-                continue
-            p = o + t_hit[..., None] * dd
-            n = (p - c) / BALL_RADIUS_M
-            n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-9)
-            sh = BALL_AMBIENT + BALL_DIFFUSE * np.clip(n @ LIGHT_DIR, 0.0, None)
-            cov[sub] += k
-            col[sub] += k[..., None] * sh[..., None] * albedo
-            t_min[sub] = np.where(k > 0, np.minimum(t_min[sub], t_hit), t_min[sub])
-        return cov / n_samples, col / n_samples, t_min
+        cosang = np.einsum("hwc,kc->khw", dirs, u)  # (K, h, w)
+        # atan2 keeps precision at small angles where acos would not: sin from the cross product.
+        cross = np.cross(dirs[None, :, :, :], u[:, None, None, :])
+        sinang = np.linalg.norm(cross, axis=3)
+        ang = np.arctan2(sinang, cosang)
+        alpha_ang = np.arcsin(np.minimum(BALL_RADIUS_M / D, 1.0))[:, None, None]
+        k = np.clip((alpha_ang - ang) * ppr + 0.5, 0.0, 1.0)
+        b = cosang * D[:, None, None]
+        disc = b * b - (D * D - BALL_RADIUS_M**2)[:, None, None]
+        t_hit = b - np.sqrt(np.maximum(disc, 0.0))
+        k = np.where((t_hit < depth[None]) & (cosang > 0), k, 0.0)
+        p = o + t_hit[..., None] * dirs[None]
+        n = (p - centres[:, None, None, :]) / BALL_RADIUS_M
+        n /= np.maximum(np.linalg.norm(n, axis=3, keepdims=True), 1e-9)
+        sh = BALL_AMBIENT + BALL_DIFFUSE * np.clip(n @ LIGHT_DIR, 0.0, None)
+        albedo = 255.0 * np.asarray(BALL_BGR)
+        cov = k.sum(axis=0) / n_samples
+        col = (k * sh).sum(axis=0)[..., None] * albedo / n_samples
+        t_min = np.where(k > 0, t_hit, np.inf).min(axis=0)
+        return cov, col, t_min
 
     def _distractor_bbox(self, view: _EyeView, dis: Distractor, t: float) -> tuple[int, int, int, int] | None:
         if isinstance(dis, Person):

@@ -69,8 +69,11 @@ def bench_render(
         typer.echo(f"{res:>4} {f['frame_shape'][1]}x{f['frame_shape'][0]}: static trace {f['static_trace_s']:.1f} s, "
                    f"frame {f['ball_ms_mean']:.1f} ms (p95 {f['ball_ms_p95']:.1f}), with distractors "
                    f"{f['ball_person_cone_ms_mean']:.1f} ms; {f['rigs_at_25hz_per_core']:.1f} rigs at 25 Hz per core")
+    import os
+
     summary = {
         "benchmark": "render",
+        "load_average_1min": os.getloadavg()[0],  # this machine is shared: figures scale with load
         "conditions": f"rig {rig} of layout {layout}, {frames} frames per case, one process on this machine; "
         "static scene traced once per resolution (included as static_trace_s), each frame composites the "
         "ball (12 m/s, blurred over the rig's exposure) and sensor noise",
