@@ -17,7 +17,15 @@ RATE_HZ = 25.0  # ESTHER's rigs ran at 25 Hz
 def measure(resolution: str, frames: int, rig_id: str, layout: str, seed: int = 0) -> dict[str, Any]:
     import numpy as np
 
-    from esther_sim.render import OrangeObject, Person, StereoRenderer, load_layout_box, load_rigs, scene_with_box
+    from esther_sim.render import (
+        Distractor,
+        OrangeObject,
+        Person,
+        StereoRenderer,
+        load_layout_box,
+        load_rigs,
+        scene_with_box,
+    )
 
     rigs = {r.id: r for r in load_rigs(layout)}
     if rig_id not in rigs:
@@ -34,13 +42,14 @@ def measure(resolution: str, frames: int, rig_id: str, layout: str, seed: int = 
     person = Person(lambda t: (-2.0 + 0.8 * t, -3.0))
     cone = OrangeObject((1.0, 3.5))
     out: dict[str, Any] = {"static_trace_s": round(static_s, 3)}
-    for name, kw in (("ball", {}), ("ball_person_cone", {"distractors": [person, cone]})):
-        r.render(0.0, ball, **kw)  # warm-up
+    cases: tuple[tuple[str, list[Distractor]], ...] = (("ball", []), ("ball_person_cone", [person, cone]))
+    for name, distractors in cases:
+        r.render(0.0, ball, distractors=distractors)  # warm-up
         ms = []
         for k in range(frames):
             t = k / RATE_HZ % 0.7
             t1 = time.perf_counter()
-            frame = r.render(t, ball, **kw)
+            frame = r.render(t, ball, distractors=distractors)
             ms.append((time.perf_counter() - t1) * 1e3)
         a = np.asarray(ms)
         out[f"{name}_ms_mean"] = float(a.mean())
