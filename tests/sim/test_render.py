@@ -281,3 +281,20 @@ def test_bad_input_is_refused(noisy: StereoRenderer) -> None:
     f = noisy.render(0.0, lambda t: (np.array([np.nan, 0.0, 1.0]), True))
     assert not orange_mask(f).any()
     assert noisy.project_ball(noisy.rig.pose.apply([0.0, 0.0, -2.0])) is None
+
+
+def test_static_views_kept_on_disk(tmp_path, monkeypatch) -> None:
+    from esther_sim import render
+
+    monkeypatch.setenv(render.CACHE_ENV, str(tmp_path))
+    scene = SceneOptions(clutter=(), net=False)
+    a = StereoRenderer(make_rig(), "VGA", scene=scene, noise=False).render(0.0)
+    files = list(tmp_path.glob("static-*.npz"))
+    assert len(files) == 1
+    render.clear_cache()
+    b = StereoRenderer(make_rig(), "VGA", scene=scene, noise=False).render(0.0)
+    np.testing.assert_array_equal(a, b)
+    files[0].write_bytes(b"not an npz")  # a broken cache file is traced again, not trusted
+    render.clear_cache()
+    c = StereoRenderer(make_rig(), "VGA", scene=scene, noise=False).render(0.0)
+    np.testing.assert_array_equal(a, c)

@@ -8,7 +8,9 @@ sensor noise. See services/sim/README.md ("Stereo rendering") for the API and co
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -449,15 +451,56 @@ def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _
     )
 
 
+_DISK_FIELDS = ("lit", "depth", "net_alpha", "net_depth", "net_lit")
+CACHE_ENV = "ESTHER_RENDER_CACHE"  # a directory: traced static views are kept there across runs
+
+
+def _disk_path(key: str) -> Path | None:
+    root = os.environ.get(CACHE_ENV)
+    if not root:
+        return None
+    digest = hashlib.sha1(key.encode()).hexdigest()[:20]
+    return Path(root) / f"static-{digest}.npz"
+
+
+def _load_views(path: Path, cams: tuple[CameraModel, CameraModel], poses: tuple[Pose, Pose],
+                light: Lighting) -> tuple[_EyeView, _EyeView] | None:
+    try:
+        with np.load(path) as z:
+            out = []
+            for e, (cam, pose) in enumerate(zip(cams, poses, strict=True)):
+                w, h = cam.size
+                uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+                norm = _Undistorter(cam)(np.stack([uu.ravel(), vv.ravel()], axis=1)).astype(np.float32)
+                f = {k: z[f"{k}{e}"] for k in _DISK_FIELDS}
+                out.append(_EyeView(cam=cam, pose=pose, norm=norm.reshape(h, w, 2),
+                                    illum=_illumination(cam, light), **f))
+            return out[0], out[1]
+    except (OSError, KeyError, ValueError):
+        return None  # missing, partial or stale: trace again
+
+
 def _static_views(rig: SimRig, resolution: str, options: SceneOptions) -> tuple[_EyeView, _EyeView]:
     key = repr((rig, resolution, options))
     hit = _CACHE.get(key)
     if hit is not None:
         _CACHE.move_to_end(key)
         return hit
-    scene = Scene(options)
-    views = (_trace_eye(rig.camera(resolution, "left"), rig.pose, rig.lighting, scene),
-             _trace_eye(rig.camera(resolution, "right"), rig.right_pose(), rig.lighting, scene))
+    cams = (rig.camera(resolution, "left"), rig.camera(resolution, "right"))
+    poses = (rig.pose, rig.right_pose())
+    disk = _disk_path(key)
+    views = _load_views(disk, cams, poses, rig.lighting) if disk is not None and disk.exists() else None
+    if views is None:
+        scene = Scene(options)
+        views = (_trace_eye(cams[0], poses[0], rig.lighting, scene), _trace_eye(cams[1], poses[1], rig.lighting, scene))
+        if disk is not None:
+            try:
+                disk.parent.mkdir(parents=True, exist_ok=True)
+                tmp = disk.with_suffix(f".{os.getpid()}.tmp.npz")
+                np.savez(tmp, **{f"{k}{e}": getattr(v, k) for e, v in enumerate(views) for k in _DISK_FIELDS})
+                tmp.replace(disk)
+            except OSError:
+                pass  # a cache that cannot be written only costs time
     _CACHE[key] = views
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
