@@ -1,0 +1,7 @@
+# Written by `esther deploy sim-configs`; tests/deploy checks it matches the match's plan.
+backend:
+  type: sim
+bus:
+  connect:
+  - tcp/127.0.0.1:7447
+  robot: esther
