@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from esther_shared import wam
 from esther_shared.geometry import F64
@@ -56,7 +57,7 @@ class ArmPlant:
     ref_q: F64 = field(default_factory=lambda: np.zeros(N))
     ref_qd: F64 = field(default_factory=lambda: np.zeros(N))
     ref_qdd: F64 = field(default_factory=lambda: np.zeros(N))
-    at_stop: F64 = field(default_factory=lambda: np.zeros(N, dtype=bool))
+    at_stop: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(N, dtype=bool))
 
     @staticmethod
     def at_rest(q: F64 | list[float] | tuple[float, ...], t: float = 0.0,
