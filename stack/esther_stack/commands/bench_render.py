@@ -53,9 +53,10 @@ def measure(resolution: str, frames: int, rig_id: str, layout: str, seed: int = 
             ms.append((time.perf_counter() - t1) * 1e3)
         a = np.asarray(ms)
         out[f"{name}_ms_mean"] = float(a.mean())
+        out[f"{name}_ms_p50"] = float(np.percentile(a, 50))
         out[f"{name}_ms_p95"] = float(np.percentile(a, 95))
     out["frame_shape"] = list(frame.shape)
-    out["rigs_at_25hz_per_core"] = float(1000.0 / (RATE_HZ * out["ball_ms_mean"]))
+    out["rigs_at_25hz_per_core"] = float(1000.0 / (RATE_HZ * out["ball_ms_p50"]))
     return out
 
 
@@ -76,8 +77,9 @@ def bench_render(
             raise fail(str(exc).strip('"')) from None
         f = results[res]
         typer.echo(f"{res:>4} {f['frame_shape'][1]}x{f['frame_shape'][0]}: static trace {f['static_trace_s']:.1f} s, "
-                   f"frame {f['ball_ms_mean']:.1f} ms (p95 {f['ball_ms_p95']:.1f}), with distractors "
-                   f"{f['ball_person_cone_ms_mean']:.1f} ms; {f['rigs_at_25hz_per_core']:.1f} rigs at 25 Hz per core")
+                   f"frame {f['ball_ms_p50']:.1f} ms p50 (mean {f['ball_ms_mean']:.1f}, p95 {f['ball_ms_p95']:.1f}), "
+                   "with distractors "
+                   f"{f['ball_person_cone_ms_p50']:.1f} ms; {f['rigs_at_25hz_per_core']:.1f} rigs at 25 Hz per core")
     import os
 
     summary = {
