@@ -112,6 +112,12 @@ class Keys:
     def estop(self) -> Topic[s.EStop]:
         return Topic(f"{self.root}/ops/estop", s.EStop)
 
+    @property
+    def estop_release(self) -> Topic[s.EStop]:
+        """Releases only (``engaged`` false), on their own key: the router lets only ``ops`` publish
+        here, while anyone may engage on ``estop`` (an ACL cannot look inside a payload)."""
+        return Topic(f"{self.root}/ops/estop/release", s.EStop)
+
     def health(self, service: str, instance: str) -> Topic[s.Health]:
         return Topic(f"{self.root}/health/{_seg(service, 'service')}/{_seg(instance, 'instance')}", s.Health)
 
