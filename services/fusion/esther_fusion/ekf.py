@@ -13,7 +13,8 @@ import numpy as np
 
 from esther_fusion.dynamics import F64, N_STATE, BallModel, deriv, process_noise, rk4, step
 
-_IP, _IV, _IW = np.arange(3), np.arange(3, 6), np.arange(6, 9)
+# Flat indices of Q's non-zeros: the diagonal (p, v, w) and the p-v cross terms, both sides.
+_QIDX = np.array([i * 10 for i in range(9)] + [i * 9 + i + 3 for i in range(3)] + [(i + 3) * 9 + i for i in range(3)])
 H = np.zeros((3, N_STATE))
 H[0, 0] = H[1, 1] = H[2, 2] = 1.0
 
@@ -44,17 +45,14 @@ def predict(g: Gaussian, dt: float, model: BallModel, noise: NoiseModel) -> tupl
     h = dt / n
     qa, qb, qc = noise.accel_psd * h**3 / 3.0, noise.accel_psd * h * h / 2.0, noise.accel_psd * h
     qd = noise.spin_psd * h
+    q = np.array([qa, qa, qa, qc, qc, qc, qd, qd, qd, qb, qb, qb, qb, qb, qb])
     bounces = 0
     for _ in range(n):
         r = step(x, h, model)
         assert r.J is not None
         x = r.x
         P = r.J @ P @ r.J.T
-        P[_IP, _IP] += qa  # + process_noise(h, ...), added in place: the same Q, no 9x9 build
-        P[_IP, _IV] += qb
-        P[_IV, _IP] += qb
-        P[_IV, _IV] += qc
-        P[_IW, _IW] += qd
+        P.flat[_QIDX] += q  # + process_noise(h, ...) in one indexed add: no 9x9 build
         if r.bounced:
             bounces += 1
             assert r.bounce_noise is not None

@@ -54,7 +54,7 @@ class TrackerConfig:
     gap_s: float = 0.3  # no fused fix for this long: the ball is lost
     history_s: float = 0.6  # late fixes up to this much older than the newest are replayed
     min_detections_confident: int = 8
-    confident_point_std_m: float = 0.06  # 3 sigma of the worst direction inside the 0.20 m head
+    confident_point_std_m: float = 0.05  # 4 sigma of the worst direction inside the 0.20 m head
     confident_time_std_s: float = 0.05
     # What a rig's own covariance cannot know: its calibration (AprilTag pose: ~1 cm and 0.2 deg,
     # per axis / sqrt 3) and its clock offset (~2 ms, i.e. 1.6 cm along an 8 m/s flight).
