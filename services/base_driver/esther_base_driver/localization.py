@@ -1,8 +1,10 @@
 """The chair's localization: an EKF over wheel odometry, the IMU and LiDAR odometry, with slip detection.
 
-State: x, y, yaw (world), v (forward speed), omega (yaw rate), gyro bias, accelerometer bias, and a
-clone of (x, y, yaw) at the last LiDAR scan (stochastic cloning, so that a scan-to-scan displacement
-from LiDAR odometry is fused as what it is: a relative measurement).
+State: x, y, yaw (world), v (forward speed), omega (yaw rate), gyro bias, accelerometer bias, the
+wheels' scale (effective over nominal radius: tyre pressure and load change it by a few percent, a
+drift the LiDAR displacements make observable), and a clone of (x, y, yaw) at the last LiDAR scan
+(stochastic cloning, so that a scan-to-scan displacement from LiDAR odometry is fused as what it
+is: a relative measurement).
 
 - The IMU's forward acceleration drives v between measurements (a control input), its gyro
   measures omega + bias: 400 Hz of both.
@@ -25,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-N = 10
-IX, IY, IYAW, IV, IW, IBG, IBA, CX, CY, CYAW = range(N)
+N = 11
+IX, IY, IYAW, IV, IW, IBG, IBA, IK, CX, CY, CYAW = range(N)
 
 
 def wrap(a: float) -> float:
@@ -46,6 +48,11 @@ class EkfParams:
     yaw_rate_walk_rps2: float = 4.0
     # Wheel speeds from 8192-CPR counts over 4 ms are good to ~3 mm/s; the rest is tyre deformation.
     wheel_speed_noise_mps: float = 0.01
+    # Prior on the effective wheel radius and its drift per sqrt(s). Zero (not estimated) unless an
+    # absolute-ish source (LiDAR odometry) is fused: the IMU alone makes it barely observable and
+    # a wandering scale costs more than it corrects. With LiDAR: 0.02 and 1e-4.
+    wheel_scale_sigma: float = 0.0
+    wheel_scale_walk: float = 0.0
     # Slip: the wheels' and the IMU's forward accelerations, each averaged over this window, differ
     # by more than the threshold. Noise over 100 ms: ~0.05 m/s^2 from the counts, ~0.01 from the IMU.
     slip_window_s: float = 0.1
@@ -54,6 +61,7 @@ class EkfParams:
     # LiDAR odometry between two scans (kiss-icp on a court hall: millimetres).
     lidar_pos_noise_m: float = 0.005
     lidar_yaw_noise_rad: float = 0.003
+    lidar_gate_chi2: float = 16.3  # 3 degrees of freedom, 99.9%
 
 
 class BaseEkf:
@@ -63,7 +71,8 @@ class BaseEkf:
         self.x = np.zeros(N)
         self.x[IX], self.x[IY], self.x[IYAW] = pose
         self.x[CX:] = self.x[IX:IYAW + 1]
-        self.P = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4, 1e-2, 1e-6, 1e-6, 1e-6])
+        self.x[IK] = 1.0
+        self.P = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4, 1e-2, self.p.wheel_scale_sigma ** 2, 1e-6, 1e-6, 1e-6])
         self.t = t
         self.accel_in = 0.0
         self.t_imu = -math.inf
@@ -74,6 +83,8 @@ class BaseEkf:
         self.wheel_updates = 0
         self.wheel_rejected = 0
         self.has_clone = False
+        self.lidar_updates = 0
+        self.lidar_rejected = 0
 
     # --- prediction
     def predict(self, t: float) -> None:
@@ -102,6 +113,7 @@ class BaseEkf:
         Q[IW] = p.yaw_rate_walk_rps2 ** 2 * dt
         Q[IBG] = p.gyro_bias_walk ** 2 * dt
         Q[IBA] = p.accel_bias_walk ** 2 * dt
+        Q[IK] = p.wheel_scale_walk ** 2 * dt
         self.P = F @ self.P @ F.T + np.diag(Q)
         self.t = t
 
@@ -135,12 +147,12 @@ class BaseEkf:
         self._wheel_hist.append((t, v_meas))
         while len(self._wheel_hist) > 2 and self._wheel_hist[1][0] <= t - p.slip_window_s:
             self._wheel_hist.popleft()
-        while self._imu_hist and self._imu_hist[0][0] <= t - p.slip_window_s:
-            self._imu_hist.popleft()
         t_old, v_old = self._wheel_hist[0]
+        while self._imu_hist and self._imu_hist[0][0] <= t_old:
+            self._imu_hist.popleft()  # the same window as the wheels'
         imu_live = t - self.t_imu <= p.imu_timeout_s
         if imu_live and t - t_old >= 0.5 * p.slip_window_s and self._imu_hist:
-            a_wheel = (v_meas - v_old) / (t - t_old)
+            a_wheel = (v_meas - v_old) / (t - t_old) / max(0.5, float(self.x[IK]))
             a_imu = sum(a for _, a in self._imu_hist) / len(self._imu_hist) - float(self.x[IBA])
             if abs(a_wheel - a_imu) > p.slip_accel_mps2:
                 if t > self.slip_until:
@@ -149,12 +161,13 @@ class BaseEkf:
         if t <= self.slip_until:
             self.wheel_rejected += 1
             return False
+        k = float(self.x[IK])
         H = np.zeros((2, N))
-        H[0, IV] = 1.0
-        H[1, IW] = 1.0
+        H[0, IV], H[0, IK] = k, self.x[IV]
+        H[1, IW], H[1, IK] = k, self.x[IW]
         sw = p.wheel_speed_noise_mps
         R = np.diag([sw ** 2 / 2.0, 2.0 * sw ** 2 / track_m ** 2])
-        self._update(np.array([v_meas, omega_meas]), np.array([self.x[IV], self.x[IW]]), H, R)
+        self._update(np.array([v_meas, omega_meas]), np.array([k * self.x[IV], k * self.x[IW]]), H, R)
         self.wheel_updates += 1
         return True
 
@@ -186,7 +199,15 @@ class BaseEkf:
             H[2, IYAW], H[2, CYAW] = 1.0, -1.0
             p = self.p
             R = np.diag([p.lidar_pos_noise_m ** 2, p.lidar_pos_noise_m ** 2, p.lidar_yaw_noise_rad ** 2])
-            self._update(np.array([dx, dy, dyaw]), h, H, R, angle_rows=(2,))
+            z = np.array([dx, dy, dyaw])
+            y = z - h
+            y[2] = wrap(float(y[2]))
+            S = H @ self.P @ H.T + R
+            if float(y @ np.linalg.solve(S, y)) > p.lidar_gate_chi2:
+                self.lidar_rejected += 1  # a registration that failed: not a measurement
+            else:
+                self._update(z, h, H, R, angle_rows=(2,))
+                self.lidar_updates += 1
         self.clone()
 
     # --- output

@@ -38,6 +38,12 @@ class LidarSettings(BaseModel):
     cell_m: float = 0.1
     # A flying ball returns a point or two: an obstacle needs at least this many in one cell.
     min_points_per_cell: int = Field(default=3, ge=1)
+    # LiDAR odometry (kiss-icp) fused into the localization. Off: in the simulated hall (a few walls
+    # seen by 16 rings) kiss-icp's point-to-point registration under-reads the motion (a 5 cm step
+    # registered as 1-4 cm, see the README); the wheel + IMU filter alone meets the targets there.
+    odometry: bool = False
+    # kiss-icp's map voxel: half a metre suits a hall's walls, nets and posts.
+    odometry_voxel_m: float = Field(default=0.5, gt=0.0)
 
 
 class BaseDriverSettings(ServiceSettings):
@@ -101,7 +107,9 @@ class BaseDriverNode(Node):
         self.obstacles = ObstacleFilter(ls.mount_xyz, ls.mount_yaw, ls.min_height_m, ls.max_height_m,
                                         ls.min_range_m, ls.max_range_m, ls.cell_m, ls.min_points_per_cell)
         now = ctx.clock.now()
-        self.ekf = BaseEkf(EkfParams(), (st.initial_x, st.initial_y, st.initial_yaw), now)
+        lidar_fused = st.lidar.enabled and st.lidar.odometry
+        self.ekf_params = EkfParams(wheel_scale_sigma=0.02, wheel_scale_walk=1e-4) if lidar_fused else EkfParams()
+        self.ekf = BaseEkf(self.ekf_params, (st.initial_x, st.initial_y, st.initial_yaw), now)
         self.odom = WheelOdometry(CHAIR.encoder_cpr, CHAIR.gear_ratio, CHAIR.wheel_radius_m)
         self.goal: s.BaseGoal | None = None
         self.goal_rx = -math.inf
@@ -119,6 +127,15 @@ class BaseDriverNode(Node):
         self.link_error = ""
         self.link: McuLink | None = None
         self.rejected_goals = 0
+        self.lidar_odom = None
+        if ls.enabled and ls.odometry:
+            try:
+                from esther_base_driver.lidar_odom import LidarOdometry
+
+                self.lidar_odom = LidarOdometry(ls.mount_xyz, ls.mount_yaw, min_range_m=ls.min_range_m,
+                                                voxel_m=ls.odometry_voxel_m)
+            except ImportError as exc:
+                ctx.log.error("LiDAR odometry off: kiss-icp is not installed (%s)", exc)
         self.blocked = False
 
         self.pub_cmd = ctx.bus.publisher(k.base_command)
@@ -185,6 +202,18 @@ class BaseDriverNode(Node):
             self.ctx.log.warning("lidar scan refused: %s", exc)
             return
         self.obstacles.update(pts, self.ekf.pose)
+        if self.lidar_odom is None:
+            return
+        try:
+            delta = self.lidar_odom.register(pts, msg.stamp, msg.duration_s)
+        except Exception as exc:  # a registration failure must not stop the driver
+            self.ctx.log.warning("lidar odometry failed on a scan: %s", exc)
+            self.ekf.clone()
+            return
+        if delta is None:
+            self.ekf.clone()
+        else:
+            self.ekf.lidar_delta(max(self.ctx.clock.now(), self.ekf.t), delta.dx, delta.dy, delta.dyaw)
 
     def on_estop(self, msg: s.EStop, key: str) -> None:
         if msg.engaged:
@@ -383,7 +412,7 @@ class BaseDriverNode(Node):
         vals = [float(v) for v in x[:5]]
         if not all(math.isfinite(v) for v in vals) or not np.isfinite(P3).all():
             self.ctx.log.error("localization diverged: resetting at the last finite pose")
-            self.ekf = BaseEkf(EkfParams(), (self.st.initial_x, self.st.initial_y, self.st.initial_yaw), now)
+            self.ekf = BaseEkf(self.ekf_params, (self.st.initial_x, self.st.initial_y, self.st.initial_yaw), now)
             return
         self.pub_state.put(s.BaseState(
             stamp=now, x=vals[0], y=vals[1], yaw=vals[2], v=vals[3], omega=vals[4],
