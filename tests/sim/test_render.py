@@ -111,7 +111,7 @@ def test_right_eye_sits_one_baseline_to_the_right(rig: SimRig) -> None:
 def test_frame_shape_and_side_by_side(noisy: StereoRenderer) -> None:
     f = noisy.render(0.0)
     assert f.shape == (720, 2560, 3) and f.dtype == np.uint8
-    # Noise: two frames differ, but only by a few levels.
+    # Noise: consecutive frames always differ, but only by a few levels.
     g = noisy.render(0.04)
     d = f.astype(int) - g.astype(int)
     assert 1.5 < d.std() < 6.0

@@ -306,7 +306,7 @@ class _EyeView:
 _CACHE: OrderedDict[str, tuple[_EyeView, _EyeView]] = OrderedDict()
 _CACHE_SIZE = 12
 # Frame noise: NOISE_FRAMES pre-scaled noise fields per renderer, each with half the variance of the
-# sensor's noise at the static scene's pixel values; a frame adds two different ones (30 pairs), in
+# sensor's noise at the static scene's pixel values; a frame adds or subtracts two different ones, in
 # 8-bit arithmetic without overflow: the static image keeps NOISE_HEADROOM_DN from 0 and 255 and
 # each field is clipped to +-NOISE_HEADROOM_DN / 2 (3.8 sigma for sigma 3 DN).
 NOISE_FRAMES = 6
@@ -552,6 +552,7 @@ class StereoRenderer:
         else:
             self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
             self._noise = []
+        self._last_noise: frozenset[tuple[int, bool]] = frozenset()
 
     # -- geometry --------------------------------------------------------------------------
 
@@ -617,9 +618,16 @@ class StereoRenderer:
         if not math.isfinite(exp) or exp < 0:
             raise ValueError(f"exposure must be a non-negative time, not {exposure_s!r}")
         if self._noise:
-            i, j = (int(v) for v in self.rng.choice(len(self._noise), 2, replace=False))
-            frame = np.add(self._static_u8, self._noise[i])
-            np.add(frame, self._noise[j], out=frame)
+            # Two different fields, each added or subtracted (60 combinations), never the last one.
+            while True:
+                i, j = (int(v) for v in self.rng.choice(len(self._noise), 2, replace=False))
+                si, sj = (bool(v) for v in self.rng.integers(0, 2, 2))
+                combo = frozenset(((i, si), (j, sj)))
+                if combo != self._last_noise:
+                    break
+            self._last_noise = combo
+            frame = (np.add if si else np.subtract)(self._static_u8, self._noise[i])
+            (np.add if sj else np.subtract)(frame, self._noise[j], out=frame)
         else:
             frame = self._static_u8.copy()
         noise = bool(self._noise)
