@@ -13,10 +13,16 @@ from esther_base_driver.link import LinkError, McuLink, SerialLinkSettings
 from esther_base_driver.localization import BaseEkf, EkfParams, WheelOdometry
 from esther_base_driver.planner import Goal, Limits, Planner
 from esther_base_driver.protocol import Fault, McuMode, McuStatus, WheelCommand, fault_names
-from esther_base_driver.safety import CourtMap, ObstacleFilter, clamp_to_fence, decode_scan, free_distance
+from esther_base_driver.safety import (
+    CourtMap,
+    ObstacleFilter,
+    clamp_to_fence,
+    decode_scan,
+    free_distance,
+    load_court_map,
+)
 from esther_base_driver.sim_mcu import SimMcuSettings
 from esther_shared import schemas as s
-from esther_shared.config import read_mapping, validate
 from esther_shared.node import Node, ServiceSettings
 from esther_shared.robot import CHAIR
 
@@ -76,7 +82,8 @@ class BaseDriverSettings(ServiceSettings):
     yaw_rate_rps: float = Field(default=CHAIR.omega_max_rps, gt=0.0)
     # The chair with the arm folded fits a circle of this radius about its centre.
     footprint_radius_m: float = Field(default=0.6, gt=0.0)
-    court_map_file: Path | None = Field(default=None, description="YAML/JSON CourtMap; defaults if unset")
+    # A CourtMap YAML/JSON, or a hall map (the simulator's services/sim/esther_sim/maps/*.yaml format).
+    court_map_file: Path | None = Field(default=None, description="court map or hall map; defaults if unset")
     lidar: LidarSettings = Field(default_factory=LidarSettings)
     # The IMU of the simulated court arrives on the bus (keys.sim_chair_imu).
     use_sim_imu: bool = True
@@ -101,8 +108,7 @@ class BaseDriverNode(Node):
         self.limits = Limits(st.accel_mps2, st.decel_mps2, st.speed_mps, st.yaw_rate_rps, CHAIR.track_m,
                              CHAIR.wheel_radius_m)
         self.planner = Planner(self.limits)
-        self.cmap = (validate(CourtMap, read_mapping(st.court_map_file), str(st.court_map_file))
-                     if st.court_map_file else CourtMap())
+        self.cmap = load_court_map(st.court_map_file) if st.court_map_file else CourtMap()
         ls = st.lidar
         self.obstacles = ObstacleFilter(ls.mount_xyz, ls.mount_yaw, ls.min_height_m, ls.max_height_m,
                                         ls.min_range_m, ls.max_range_m, ls.cell_m, ls.min_points_per_cell)

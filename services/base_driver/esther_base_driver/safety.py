@@ -8,13 +8,16 @@ is only allowed to travel that far (it stops short; it does not plan around obst
 from __future__ import annotations
 
 import base64
+import itertools
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from esther_shared import court
+from esther_shared.config import ConfigError, read_mapping, validate
 
 
 class Fence(BaseModel):
@@ -62,6 +65,29 @@ class CourtMap(BaseModel):
     fence: Fence = Field(default_factory=Fence)
     circles: list[CircleObstacle] = Field(default_factory=default_circles)
     segments: list[SegmentObstacle] = Field(default_factory=default_segments)
+
+
+def load_court_map(path: Path) -> CourtMap:
+    """A CourtMap file, or a hall map (``format: esther-hall-map``, the simulator's maps/*.yaml).
+
+    Hall maps in the plane: every panel is a segment, every cylinder a disc, every box its
+    rectangle's four sides; the fence stays the default (the hall's walls are obstacles anyway).
+    """
+    data = read_mapping(path)
+    if data.get("format") != "esther-hall-map":
+        return validate(CourtMap, data, str(path))
+    try:
+        segs = [SegmentObstacle(x1=float(p["a"][0]), y1=float(p["a"][1]), x2=float(p["b"][0]), y2=float(p["b"][1]))
+                for p in data.get("panels") or ()]
+        circles = [CircleObstacle(x=float(c["centre"][0]), y=float(c["centre"][1]), r=float(c["radius_m"]))
+                   for c in data.get("cylinders") or ()]
+        for b in data.get("boxes") or ():
+            (x0, y0), (x1, y1) = b["min"][:2], b["max"][:2]
+            corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)]
+            segs += [SegmentObstacle(x1=a[0], y1=a[1], x2=c[0], y2=c[1]) for a, c in itertools.pairwise(corners)]
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise ConfigError(str(path), "<hall map>", f"malformed entry: {exc!r}") from None
+    return CourtMap(circles=circles, segments=segs)
 
 
 def clamp_to_fence(x: float, y: float, fence: Fence, margin: float) -> tuple[float, float]:
