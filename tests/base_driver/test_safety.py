@@ -32,7 +32,7 @@ def test_the_simulators_hall_map_loads_as_obstacles() -> None:
 def test_malformed_hall_map_is_a_config_error(tmp_path: Path) -> None:
     f = tmp_path / "bad.yaml"
     f.write_text("format: esther-hall-map\npanels:\n  - {name: w, a: [0, 0]}\n")
-    with pytest.raises(ConfigError, match="bad.yaml"):
+    with pytest.raises(ConfigError, match=r"bad\.yaml"):
         load_court_map(f)
 
 
