@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from esther_shared.bus.core import Bus, Subscription, Token
+from esther_shared.bus.settings import BusSettings, plaintext
 from esther_shared.clock import Clock, WallClock
 from esther_shared.config import ConfigError, load_settings
 from esther_shared.keys import Keys
@@ -41,6 +42,18 @@ def load_node_class(name: str) -> type[Node]:
             return cls
     known = ", ".join(sorted(services())) or "none installed"
     raise KeyError(f"no service named {name!r} (installed: {known})")
+
+
+def check_transport(bus: BusSettings, insecure: bool = False) -> None:
+    """Refuse plaintext endpoints where TLS is required (a court's ``bus.require_tls``), unless the
+    operator explicitly asked for ``--insecure``. A simulated deployment may run either way."""
+    if not bus.require_tls or insecure:
+        return
+    bad = plaintext(bus.connect)
+    if bad:
+        raise ConfigError("settings", "bus.connect",
+                          f"plaintext endpoint(s) {', '.join(bad)} where bus.require_tls is set: use tls/ "
+                          "endpoints with bus.tls (esther certs init), or pass --insecure explicitly")
 
 
 class Attached:
@@ -96,9 +109,15 @@ class Attached:
                 self._token.undeclare()
 
 
-def run(node_cls: type[Node], settings: ServiceSettings, stop_event: threading.Event | None = None) -> int:
-    """Run a node on the wall clock over zenoh until SIGINT/SIGTERM (or ``stop_event``)."""
+def run(node_cls: type[Node], settings: ServiceSettings, stop_event: threading.Event | None = None,
+        insecure: bool = False) -> int:
+    """Run a node on the wall clock over zenoh until SIGINT/SIGTERM (or ``stop_event``).
+
+    ConfigError if the settings require TLS and name a plaintext endpoint (see ``check_transport``).
+    """
     from esther_shared.bus.zenoh_bus import ZenohBus
+
+    check_transport(settings.bus, insecure)
 
     stop = stop_event or threading.Event()
     if threading.current_thread() is threading.main_thread():
@@ -145,12 +164,14 @@ def main(node_cls: type[Node] | None = None, argv: list[str] | None = None) -> i
         parser.add_argument("name")
     parser.add_argument("--config", type=Path, default=None, help="settings file (YAML or JSON)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--insecure", action="store_true", help="allow plaintext endpoints where bus.require_tls")
     args = parser.parse_args(argv)
     try:
         cls = node_cls or load_node_class(args.name)
         settings = load_settings(cls.settings_model, args.config, args.overrides)
+        check_transport(settings.bus, args.insecure)
     except (ConfigError, KeyError, TypeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     setup_logging(cls.service, settings.instance, settings.log_level)
-    return run(cls, settings)
+    return run(cls, settings, insecure=args.insecure)

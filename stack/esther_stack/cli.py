@@ -41,6 +41,8 @@ def service(
     name: Annotated[str, typer.Argument(help="service to run: " + ", ".join(sorted(_installed_services())))],
     config: Annotated[Path | None, typer.Option("--config", "-c", help="settings file (YAML or JSON)")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="override a setting: KEY=VALUE (repeatable)")] = None,
+    insecure: Annotated[bool, typer.Option("--insecure", help="allow plaintext endpoints even where the settings "
+                                           "require TLS (bus.require_tls, a court)")] = False,
 ) -> None:
     """Run one service alone over zenoh, until Ctrl-C or SIGTERM."""
     from esther_shared import runtime
@@ -50,24 +52,36 @@ def service(
     try:
         cls = runtime.load_node_class(name)
         settings = load_settings(cls.settings_model, config, set_ or [])
+        runtime.check_transport(settings.bus, insecure)
     except (ConfigError, KeyError, TypeError) as exc:
         raise fail(str(exc).strip('"')) from None
     setup_logging(cls.service, settings.instance, settings.log_level)
-    raise typer.Exit(runtime.run(cls, settings))
+    raise typer.Exit(runtime.run(cls, settings, insecure=insecure))
 
 
 @app.command()
 def router(
     listen: Annotated[list[str] | None, typer.Option("--listen", help="endpoint, e.g. tcp/0.0.0.0:7447")] = None,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="router settings file (YAML or JSON): "
+                                                "listen, tls, acl, require_tls")] = None,
+    insecure: Annotated[bool, typer.Option("--insecure", help="allow plaintext endpoints where require_tls")] = False,
 ) -> None:
-    """Run a zenoh router in this process (local and simulated runs)."""
+    """Run a zenoh router in this process (local and simulated runs; a court's with tls and acl)."""
+    import json
     import signal
     import threading
 
-    from esther_shared.bus.settings import RouterSettings
+    from esther_shared.bus.settings import RouterSettings, plaintext
     from esther_shared.bus.zenoh_bus import Router
+    from esther_shared.config import ConfigError, load_settings
 
-    settings = RouterSettings(listen=listen) if listen else RouterSettings()
+    try:
+        settings = load_settings(RouterSettings, config, [f"listen={json.dumps(listen)}"] if listen else [])
+    except ConfigError as exc:
+        raise fail(str(exc).strip('"')) from None
+    if settings.require_tls and not insecure and plaintext(settings.listen):
+        raise fail(f"plaintext endpoint(s) {', '.join(plaintext(settings.listen))} where require_tls is set: "
+                   "listen on tls/ with tls files (esther certs init), or pass --insecure explicitly")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
