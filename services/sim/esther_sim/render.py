@@ -742,19 +742,20 @@ class StereoRenderer:
     def _blend(lit: F64, depth: F64, layer: tuple[F64, F64, F64], *, t_hit: F64, cov: F64,
                col_acc: F64, opaque: bool) -> None:
         """Composite a layer with coverage ``cov`` and premultiplied colour ``col_acc`` (for the
-        ball) or plain colour (``opaque``) at distance ``t_hit`` into the static patch, in place.
-        ``layer`` is the net's (alpha, distance, lit colour) on the patch."""
-        alpha, net_depth, net_lit = layer
-        a_eff = np.where((net_depth < t_hit) & (alpha > 0), alpha, 0.0)
+        ball) or plain colour (``opaque``) at distance ``t_hit`` into the static patch, in place,
+        on the pixels it covers. ``layer`` is the net's (alpha, distance, lit colour) on the patch."""
+        m = (cov > 0) & (t_hit < depth) if opaque else cov > 0
+        if not m.any():
+            return
+        alpha, net_depth, net_lit = (a[m] for a in layer)
+        c, th, base = cov[m], t_hit[m], lit[m]
+        a_eff = np.where((net_depth < th) & (alpha > 0), alpha, 0.0)
         one = np.maximum(1.0 - a_eff, 1e-6)
-        bg = np.where(a_eff[..., None] > 0, (lit - a_eff[..., None] * net_lit) / one[..., None], lit)
+        bg = np.where(a_eff[:, None] > 0, (base - a_eff[:, None] * net_lit) / one[:, None], base)
+        premult = col_acc[m] * c[:, None] if opaque else col_acc[m]
+        lit[m] = base + (1.0 - a_eff)[:, None] * (premult - c[:, None] * bg)
         if opaque:
-            cov = np.where(t_hit < depth, cov, 0.0)
-        premult = col_acc * cov[..., None] if opaque else col_acc
-        lit += (1.0 - a_eff)[..., None] * (premult - cov[..., None] * bg)
-        if opaque:
-            front = cov > 0
-            depth[front] = t_hit[front]
+            depth[m] = th
 
     def _ball_coverage(self, view: _EyeView, o: F64, dirs: F64, ball: list[F64], *, n_samples: int,
                        depth: F64, origin: tuple[int, int]) -> tuple[F64, F64, F64]:
@@ -806,34 +807,37 @@ class StereoRenderer:
 
     @staticmethod
     def _trace_distractor(dis: Distractor, t: float, o: F64, dirs: F64) -> tuple[F64, F64]:
-        """Distance (inf = miss) and colour (scene units, before lighting) of a distractor."""
+        """Distance (inf = miss) and colour (scene units, before lighting) of a distractor; the
+        colour is computed only where a ray hits."""
         shp = dirs.shape[:2]
         d = dirs.reshape(-1, 3)
         o2 = np.broadcast_to(o.reshape(1, 3), d.shape)
+        col = np.zeros(d.shape)
         if isinstance(dis, Person):
             x, y = dis.path(t)
             hips, head_r = 0.95, 0.11
             body_top = dis.height_m - 2 * head_r - 0.05
             t_b, n_b = ray_zcyl(o2, d, (x, y), dis.radius_m, (0.0, body_top))
-            z_b = o2[:, 2] + np.where(np.isfinite(t_b), t_b, 0.0) * d[:, 2]
-            col_b = np.where((z_b > hips)[:, None], np.array(dis.shirt_bgr), np.array(dis.trousers_bgr))
             hc = np.array([x, y, dis.height_m - head_r])
             v = hc - o
             bq = d @ v
             disc = bq * bq - (v @ v - head_r**2)
             t_h = np.where(disc > 0, bq - np.sqrt(np.maximum(disc, 0.0)), np.inf)
             t_h = np.where(t_h > 0, t_h, np.inf)
-            n_h = (o2 + np.where(np.isfinite(t_h), t_h, 0.0)[:, None] * d - hc) / head_r
-            use_h = t_h < t_b
-            t_hit = np.where(use_h, t_h, t_b)
-            n = np.where(use_h[:, None], n_h, n_b)
-            col = np.where(use_h[:, None], np.array(dis.skin_bgr), col_b)
+            t_hit = np.minimum(t_h, t_b)
+            hb = np.flatnonzero(np.isfinite(t_b) & (t_b <= t_h))
+            hh = np.flatnonzero(np.isfinite(t_h) & (t_h < t_b))
+            z_b = o[2] + t_b[hb] * d[hb, 2]
+            body = np.where((z_b > hips)[:, None], np.array(dis.shirt_bgr), np.array(dis.trousers_bgr))
+            col[hb] = body * (AMBIENT + DIFFUSE * np.clip(n_b[hb] @ LIGHT_DIR, 0.0, None))[:, None]
+            n_h = (o + t_h[hh, None] * d[hh] - hc) / head_r
+            col[hh] = np.array(dis.skin_bgr) * (AMBIENT + DIFFUSE * np.clip(n_h @ LIGHT_DIR, 0.0, None))[:, None]
         else:
             (x, y) = dis.position
             t_hit, n = ray_zcyl(o2, d, (x, y), dis.radius_m, (0.0, dis.height_m))
-            col = np.broadcast_to(np.array(dis.bgr), d.shape)
-        sh = AMBIENT + DIFFUSE * np.clip(n @ LIGHT_DIR, 0.0, None)
-        return t_hit.reshape(shp), (255.0 * col * sh[:, None]).reshape((*shp, 3))
+            h = np.flatnonzero(np.isfinite(t_hit))
+            col[h] = np.array(dis.bgr) * (AMBIENT + DIFFUSE * np.clip(n[h] @ LIGHT_DIR, 0.0, None))[:, None]
+        return t_hit.reshape(shp), (255.0 * col).reshape((*shp, 3))
 
 
 def _clusters(items: list[tuple[Distractor | None, tuple[int, int, int, int]]]
