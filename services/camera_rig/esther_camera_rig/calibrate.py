@@ -274,8 +274,24 @@ class NoiseFit:
 
 
 def _fit_quadratic(D: F64, var: F64, w: F64) -> tuple[float, float, float]:
+    """Weighted least squares of var ~ a D^2 + b D + c with a, b, c >= 0 (a variance cannot shrink
+    with distance): the best of the 7 non-empty active sets whose solution is non-negative."""
     A = np.stack([D * D, D, np.ones_like(D)], axis=1) * np.sqrt(w)[:, None]
-    coef, *_ = np.linalg.lstsq(A, var * np.sqrt(w), rcond=None)
+    y = var * np.sqrt(w)
+    best: tuple[float, F64] | None = None
+    for mask in itertools.product((True, False), repeat=3):
+        cols = [i for i in range(3) if mask[i]]
+        if not cols:
+            continue
+        sol, *_ = np.linalg.lstsq(A[:, cols], y, rcond=None)
+        if np.any(sol < 0):
+            continue
+        coef = np.zeros(3)
+        coef[cols] = sol
+        r = float(np.sum((A @ coef - y) ** 2))
+        if best is None or r < best[0]:
+            best = (r, coef)
+    coef = best[1] if best is not None else np.zeros(3)
     return float(coef[0]), float(coef[1]), float(coef[2])
 
 
@@ -304,7 +320,26 @@ def fit_noise(depth: F64, err_cam: F64, bin_m: float = 0.5, min_per_bin: int = 5
     n = np.array([r["n"] for r in rows])
     lat = np.array([r["lateral_var"] for r in rows])
     dep = np.array([r["depth_var"] for r in rows])
-    # Relative weighting: each bin's variance counts by its sample size, scaled so that far bins
-    # (large variances) do not swamp the near ones.
-    return NoiseFit(_fit_quadratic(Db, lat, n / np.maximum(lat, 1e-12) ** 2 * lat.mean() ** 2),
-                    _fit_quadratic(Db, dep, n / np.maximum(dep, 1e-12) ** 2 * dep.mean() ** 2), rows, len(D))
+    # Each bin counts by its sample size: the far bins, where the errors are large, dominate, so the
+    # model errs on the side of covering them (a filter fed too small a variance trusts wrong fixes).
+    return NoiseFit(_fit_quadratic(Db, lat, n), _fit_quadratic(Db, dep, n), rows, len(D))
+
+
+def solve_stereo_rig_pose(left: list[dict[int, F64]], right: list[dict[int, F64]], box: BoxLayout,
+                          calib: Any) -> tuple[RigPoseResult, float]:
+    """Both eyes solved alone, the right eye's pose carried to the left camera through the factory
+    stereo extrinsics, the two averaged (their errors are independent); also their disagreement, m."""
+    rl = solve_rig_pose(left, box, calib.left.K, calib.left.dist)
+    try:
+        rr = solve_rig_pose(right, box, calib.right.K, calib.right.dist)
+    except ValueError:
+        return rl, float("nan")
+    # p_right = R p_left + T  =>  world_from_left = world_from_right @ right_from_left.
+    from_right = rr.pose @ Pose(np.asarray(calib.R, dtype=float), np.asarray(calib.T, dtype=float).reshape(3))
+    gap = float(np.linalg.norm(from_right.t - rl.pose.t))
+    R = _mean_rotation([rl.pose.R, from_right.R])
+    pose = Pose(R, (rl.pose.t + from_right.t) / 2.0)
+    n_l, n_r = rl.observations * 4, rr.observations * 4
+    rms = math.sqrt((rl.reprojection_error_px**2 * n_l + rr.reprojection_error_px**2 * n_r) / (n_l + n_r))
+    return RigPoseResult(pose, rms, max(rl.tags_used, rr.tags_used), rl.observations + rr.observations,
+                         rl.rejected + rr.rejected, max(rl.frames_used, rr.frames_used)), gap

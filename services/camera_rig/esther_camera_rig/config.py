@@ -48,20 +48,26 @@ class DetectionSettings(BaseModel):
     min_disparity_px: float = Field(default=1.0, gt=0.0)
     max_radius_ratio: float = Field(default=1.8, gt=1.0, description="left/right apparent size mismatch allowed")
     min_refined_area_px: int = Field(default=6, ge=1, description="full-resolution blob area, px")
+    # A ball at stereo depth Z looks f * 0.0335 / Z px in radius. Motion blur stretches it (a
+    # 30 m/s ball over a 4 ms exposure: ~1.8x the area-equivalent radius), pixelisation inflates a
+    # 1 px ball by ~1.5x; an orange cone or shirt at the same depth is several times larger.
+    size_ratio_range: tuple[float, float] = (0.5, 2.5)
 
 
 class NoiseModel(BaseModel):
     """Variance per rectified-camera axis: sigma^2 = a D^2 + b D + c (m^2), D the depth in m.
 
-    Defaults: fitted by ``esther calibrate noise`` on the simulated court at FHD (rail 3-11 m).
-    A stereo rig's depth error grows as D^2 / (f B), its lateral error as D / f: the depth
-    coefficients are tens of times the lateral ones.
+    Defaults: fitted by ``esther calibrate noise --sim`` (rig1 of the simulated court, FHD, the
+    true pose, rail 2.8-11.4 m; non-negative fit): sigma_lateral ~ 0.46 mm per metre of depth,
+    sigma_depth ~ 1.0 cm per metre (10 cm at 10 m). A stereo rig's depth error grows as
+    D^2 / (f B), its lateral error as D / f: the depth variance is ~500 times the lateral one.
+    A rig's own fit also carries its extrinsics' error (a few cm laterally).
     """
 
     model_config = ConfigDict(extra="forbid")
 
-    lateral: Coeffs = (2.0e-6, 0.0, 1.0e-5)
-    depth: Coeffs = (1.2e-3, -6.0e-3, 8.0e-3)
+    lateral: Coeffs = (2.1e-7, 0.0, 0.0)
+    depth: Coeffs = (1.0e-4, 0.0, 0.0)
     # Floors keep a fitted quadratic from going to zero or negative inside its range.
     min_sigma_lateral_m: float = Field(default=0.002, gt=0.0)
     min_sigma_depth_m: float = Field(default=0.01, gt=0.0)

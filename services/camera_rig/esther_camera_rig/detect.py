@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from esther_camera_rig.camera import Image
 from esther_camera_rig.config import ConsistencySettings, CourtVolume, DetectionSettings, NoiseModel
 from esther_camera_rig.zedcalib import Rectification
+from esther_shared.court import BALL_RADIUS_M
 from esther_shared.geometry import Pose
 
 Box = tuple[int, int, int, int]
@@ -233,6 +234,11 @@ class StereoDetector:
                     continue
                 ratio = max(a.radius, b.radius) / max(1e-6, min(a.radius, b.radius))
                 if ratio > s.max_radius_ratio:
+                    continue
+                # The size a ball would have at this pair's depth: Z = f B / d, radius f r / Z = r d / B.
+                expected = BALL_RADIUS_M * d / self.rect.baseline_m
+                size = 0.5 * (a.radius + b.radius) / expected
+                if not s.size_ratio_range[0] <= size <= s.size_ratio_range[1]:
                     continue
                 # Prefer the largest ball; among equals the best row agreement.
                 score = a.area + b.area - abs(a.y - b.y)

@@ -119,7 +119,7 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
     """Find the AprilTag box over N frames, solve the left camera's pose, write the extrinsics file."""
     import numpy as np
 
-    from esther_camera_rig.calibrate import detect_tags, load_box_layout, make_tag_detector, solve_rig_pose
+    from esther_camera_rig.calibrate import detect_tags, load_box_layout, make_tag_detector, solve_stereo_rig_pose
     from esther_camera_rig.config import Extrinsics, write_extrinsics
     from esther_camera_rig.zedcalib import read_zed_conf
     from esther_shared.config import ConfigError, read_mapping
@@ -150,10 +150,11 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
                                         placed.tag_size_m, placed.tag_gap_m)
                 box = write_box_layout(cfg_path.parent / f"{rig}.box.yaml", placed)
             renderer = render.StereoRenderer(srig, resolution, seed=seed, scene=render.scene_with_box(placed))
-            lefts = []
+            lefts, rights = [], []
             for k in range(frames):
                 img = renderer.render(k / 30.0)
                 lefts.append(img[:, : img.shape[1] // 2])
+                rights.append(img[:, img.shape[1] // 2 :])
         else:
             settings, _ = _load_rig_config(cfg_path)
             if settings.calibration_file is None:
@@ -164,29 +165,31 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
                 raise fail("--box: the box layout file is needed (tag corners in the world)")
             if source is None:
                 raise fail("--source: a recording of the box (the live camera: record it first)")
-            lefts = [f.left for f in _frames_from(source, frames)]
+            recorded = list(_frames_from(source, frames))
+            lefts, rights = [f.left for f in recorded], [f.right for f in recorded]
         calib = read_zed_conf(conf, resolution)
         layout_box = load_box_layout(box)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     detector = make_tag_detector()
     detections = [detect_tags(detector, img) for img in lefts]
+    detections_r = [detect_tags(detector, img) for img in rights]
     seen = sorted({i for d in detections for i in d})
     typer.echo(f"{len(lefts)} frames, tags seen: {seen}")
     try:
-        res = solve_rig_pose(detections, layout_box, calib.left.K, calib.left.dist)
+        res, eyes_gap = solve_stereo_rig_pose(detections, detections_r, layout_box, calib)
     except ValueError as exc:
         raise fail(f"calibration failed: {exc}") from None
     ext_path = out or cfg_path.parent / f"{rig}.extrinsics.yaml"
     ext = Extrinsics.from_pose(rig, res.pose, reprojection_error_px=res.reprojection_error_px,
                                tags_used=res.tags_used, frames_used=res.frames_used,
                                method=f"AprilTag box over {len(lefts)} frames ({res.observations} tag poses, "
-                                      f"{res.rejected} rejected), joint PnP at {resolution}")
+                                      f"{res.rejected} rejected), joint PnP per eye at {resolution}, eyes averaged")
     write_extrinsics(ext_path, ext)
     report: dict[str, Any] = {
         "rig": rig, "extrinsics_file": str(ext_path), "reprojection_error_px": res.reprojection_error_px,
         "tags_used": res.tags_used, "observations": res.observations, "rejected": res.rejected,
-        "position_m": [round(float(x), 5) for x in res.pose.t]}
+        "position_m": [round(float(x), 5) for x in res.pose.t], "left_right_disagreement_m": eyes_gap}
     if truth is not None:
         report["position_error_m"] = float(np.linalg.norm(res.pose.t - truth.t))
         report["rotation_error_deg"] = math.degrees(rotation_angle(res.pose.R.T @ truth.R))
