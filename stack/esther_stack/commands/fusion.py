@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -87,7 +88,7 @@ def run_replay(detections_path: Path, plane_x: float, out_path: Path, rate_hz: f
     bus.subscribe(keys.ball_prediction, lambda m, k: preds.append(m))
     for d in dets:
         pub = pubs.get(d.rig_id) or pubs.setdefault(d.rig_id, bus.publisher(keys.detection(d.rig_id)))
-        h.scheduler.call_at(float(d.received), lambda d=d, pub=pub: pub.put(d))
+        h.scheduler.call_at(float(d.received), functools.partial(pub.put, d))
     h.run_until(float(dets[-1].received) + 0.5)
     with out_path.open("w") as fh:
         for p in preds:
