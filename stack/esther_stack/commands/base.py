@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import os
@@ -138,15 +139,15 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
             st = self.plant.state
             self.trace.append((st.t, st.x, st.y, st.v, any(st.slipping)))
 
-    out: dict[str, Any] = {}
-    for d in distances:
+    def run(d: float, settings: BaseDriverSettings) -> tuple[list[tuple[float, float, float, float, bool]],
+                                                           list[s.BaseState], float]:
         h = Harness(seed=11)
         world = h.add(World)
-        node = h.add(BaseDriverNode, BaseDriverSettings(link=SimMcuSettings()))
+        h.add(BaseDriverNode, settings)
         bus = h.bus("bench")
         k = h.nodes[0].ctx.keys
         states: list[s.BaseState] = []
-        bus.subscribe(k.base_state, lambda m, _k, states=states: states.append(m))
+        bus.subscribe(k.base_state, lambda m, _k: states.append(m))
         h.run_for(1.0)  # standing still: the filter learns the IMU biases
         rep = bus.query(k.mode_request, s.ModeRequest(stamp=h.now, mode=s.RobotMode.AUTONOMOUS, requester="ops"))
         h.run_for(0.0)
@@ -157,9 +158,24 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
         for _ in range(400):
             goal_pub.put(s.BaseGoal(stamp=h.now, x=d, y=0.0, yaw=0.0, arrive_by=t0 + 2.0, flight_id=1))
             h.run_for(0.01)
+        h.stop()
+        return world.trace, states, t0
+
+    def errors(trace: list[tuple[float, float, float, float, bool]], states: list[s.BaseState]
+               ) -> tuple[float, float]:
+        """(largest, final) distance between the estimate and the truth at the estimate's times."""
+        times = [row[0] for row in trace]
+        errs = []
+        for m in states:
+            i = min(bisect.bisect_left(times, m.stamp), len(trace) - 1)
+            errs.append(math.hypot(m.x - trace[i][1], m.y - trace[i][2]))
+        return max(errs), errs[-1]
+
+    out: dict[str, Any] = {}
+    for d in distances:
+        trace, states, t0 = run(d, BaseDriverSettings(link=SimMcuSettings()))
         arrive = None
-        peak_err = 0.0
-        for t, x, y, v, _ in world.trace:
+        for t, x, y, v, _ in trace:
             if t < t0:
                 continue
             ok = math.hypot(x - d, y) < 0.02 and abs(v) < 0.05
@@ -167,17 +183,18 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
                 arrive = t - t0
             elif not ok:
                 arrive = None
-        last = states[-1]
-        tr = world.trace[-1]
-        err_end = math.hypot(last.x - tr[1], last.y - tr[2])
         t_min = bang_bang_time(d, CHAIR.accel_mps2, CHAIR.decel_mps2, CHAIR.v_max_mps)
         out[f"reach_{d:g}m_s"] = arrive
         out[f"reach_{d:g}m_over_bang_bang"] = (arrive / t_min) if arrive else None
         out[f"bang_bang_{d:g}m_s"] = t_min
-        out[f"localization_error_after_{d:g}m_m"] = err_end
-        out[f"slip_samples_{d:g}m"] = sum(1 for *_, sl in world.trace if sl)
-        del peak_err, node
-        h.stop()
+        out[f"slip_samples_{d:g}m"] = sum(1 for *_, sl in trace if sl)
+    # The localization figure: a 2 m dash planned at the full measured limits, so the tyres slip.
+    full = BaseDriverSettings(link=SimMcuSettings(), accel_mps2=CHAIR.accel_mps2, decel_mps2=CHAIR.decel_mps2)
+    trace, states, _ = run(2.0, full)
+    worst, final = errors(trace, states)
+    out["dash_2m_full_accel_slip_samples"] = sum(1 for *_, sl in trace if sl)
+    out["dash_2m_localization_error_max_m"] = worst
+    out["dash_2m_localization_error_final_m"] = final
     return out
 
 
