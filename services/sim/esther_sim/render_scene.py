@@ -117,18 +117,21 @@ def net_height(y: F64) -> F64:
     return NET_HEIGHT_CENTRE_M + (NET_HEIGHT_POST_M - NET_HEIGHT_CENTRE_M) * f
 
 
+_GRAIN_TEX = np.random.default_rng(1234).uniform(-1.0, 1.0, (256, 256))
+
+
 def _grain(x: F64, y: F64, cell: float) -> F64:
-    """Deterministic value noise in [-1, 1] on a square grid of ``cell`` metres (bilinear)."""
+    """Deterministic value noise in [-1, 1] on a square grid of ``cell`` metres (bilinear; the
+    pattern repeats every 256 cells)."""
     gx, gy = x / cell, y / cell
     ix, iy = np.floor(gx), np.floor(gy)
     fx, fy = gx - ix, gy - iy
-
-    def h(i: F64, j: F64) -> F64:
-        n = np.sin(i * 127.1 + j * 311.7) * 43758.5453
-        return 2.0 * (n - np.floor(n)) - 1.0
-
-    a = h(ix, iy) * (1 - fx) + h(ix + 1, iy) * fx
-    b = h(ix, iy + 1) * (1 - fx) + h(ix + 1, iy + 1) * fx
+    i0 = ix.astype(np.int64) & 255
+    j0 = iy.astype(np.int64) & 255
+    i1, j1 = (i0 + 1) & 255, (j0 + 1) & 255
+    t = _GRAIN_TEX
+    a = t[j0, i0] * (1 - fx) + t[j0, i1] * fx
+    b = t[j1, i0] * (1 - fx) + t[j1, i1] * fx
     return np.asarray(a * (1 - fy) + b * fy)
 
 
