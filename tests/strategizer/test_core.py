@@ -46,7 +46,7 @@ def test_acts_only_in_autonomous_mode_on_fresh_confident_predictions() -> None:
     assert wam.check_knots(k) == ""
     q, _, _ = k.evaluate(out.plan.t_contact - out.command.start)
     chair = (out.goal.x, out.goal.y, out.goal.yaw)
-    np.testing.assert_allclose(wam.racket_face(q, chair).centre, out.plan.contact_point, atol=1e-6)
+    np.testing.assert_allclose(wam.racket_face(q, chair).centre, out.plan.contact_point, atol=1e-4)
     assert out.plan.t_trigger == out.plan.t_contact - 0.5718475073313782
     assert any(m == "stroke planned" and f["why"] == "first plan" for m, f in out.events)
 

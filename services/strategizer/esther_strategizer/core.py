@@ -109,12 +109,19 @@ class StrategizerCore:
         self.plan_counter = 0
         self.plane_x: float | None = None
         self.lead_s = lead_time(self.shape)
+        # The nominal stroke: a court-8m ball at the nominal height on the nominal forehand, aimed.
         q2, _ = solve_shoulder_pitch(self.cfg.nominal_height_m, self.shape, ic)
-        self.nominal_q2 = q2 if q2 is not None else 1.0
-        nominal = np.array([0.0, self.nominal_q2, self.shape.shoulder_yaw_rad, 0.0, self.shape.wrist_yaw_rad,
-                            self.shape.wrist_pitch_rad, 0.0])
-        _, self.ready_q, _, _ = stroke_knots(nominal, np.zeros(7), 0.0, nominal, 10.0, shape=self.shape)
-        self.nominal_offset = rot_z(ic.chair_yaw_rad) @ centre_in_chair(self.shape, 0.0, self.nominal_q2)
+        offset = rot_z(ic.chair_yaw_rad) @ centre_in_chair(self.shape, 0.0, q2 if q2 is not None else 1.0)
+        nominal = plan_contact(np.array([0.0, float(offset[1]), self.cfg.nominal_height_m]),
+                               np.array([-7.0, 0.0, -1.0]), 10.0, 0.0, ic)
+        if nominal.ok:
+            self.nominal_offset = nominal.point - np.array([nominal.chair[0], nominal.chair[1], 0.0])
+            _, self.ready_q, _, _ = stroke_knots(nominal.q_contact, np.zeros(7), 0.0, nominal.q_contact, 10.0,
+                                                 shape=self.shape)
+        else:  # a configuration whose nominal height is out of reach: ready with the arm straight out
+            self.nominal_offset = offset
+            self.ready_q = np.array([-1.1, 1.0, self.shape.shoulder_yaw_rad, 0.9, self.shape.wrist_yaw_rad,
+                                     self.shape.wrist_pitch_rad, 0.0])
         self.ready_requested_at: float | None = None
 
     # ---------------------------------------------------------------- inputs
@@ -209,7 +216,7 @@ class StrategizerCore:
         out = Outputs()
         if self.base is not None:
             x = self.base.x if self.flight_id is None else self.flight_chair_x
-            plane = x + float(self.nominal_offset[0])
+            plane = x  # the hitting plane through the robot (the paper); contacts are extrapolated from it
             if self.plane_x is None or abs(plane - self.plane_x) > 0.05 or self._period_due(now):
                 self.plane_x = plane
                 out.hit_plane = s.HitPlane(stamp=now, plane_x=plane)

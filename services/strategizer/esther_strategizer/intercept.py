@@ -129,40 +129,98 @@ def ball_at_x(point: F64, velocity: F64, t_cross: float, x: float) -> tuple[F64,
     return p, velocity + G * dt, t_cross + dt
 
 
-def aim_face(q_c: F64, chair: tuple[float, float, float], v_ball: F64, cfg: InterceptConfig) -> tuple[F64, F64]:
-    """Palm yaw for the face angle that sends the ball toward the aim point; (q_c with it, V racket)."""
+# The planner's drag model for the return's elevation (its own, not the simulator's): a new ball
+# (m 0.0575 kg, r 0.0335 m, C_d 0.55 as in ESTHER's EKF) in air of 1.21 kg/m^3, no spin.
+DRAG_K = 0.5 * 1.21 * 0.55 * math.pi * 0.0335**2 / 0.0575
+_PHI = np.linspace(-math.pi / 2, math.pi / 2, 91)
+
+
+def flight_range(speed: float, elevation: float, height: float, drag_k: float = DRAG_K) -> float:
+    """Horizontal distance a ball launched at ``speed`` and ``elevation`` from ``height`` flies before
+    landing, under gravity and quadratic drag (midpoint steps of 20 ms)."""
+    vx, vz = speed * math.cos(elevation), speed * math.sin(elevation)
+    x, z, dt = 0.0, height, 0.02
+    for _ in range(300):
+        v = math.hypot(vx, vz)
+        mx, mz = vx - 0.5 * dt * drag_k * v * vx, vz - 0.5 * dt * (GRAVITY_MPS2 + drag_k * v * vz)
+        vm = math.hypot(mx, mz)
+        x_new, z_new = x + mx * dt, z + mz * dt
+        vx, vz = vx - dt * drag_k * vm * mx, vz - dt * (GRAVITY_MPS2 + drag_k * vm * mz)
+        if z_new <= 0.0:
+            return x + (x_new - x) * z / max(z - z_new, 1e-9)
+        x, z = x_new, z_new
+    return x
+
+
+@functools.lru_cache(maxsize=4096)
+def _elevation(speed_dm: int, distance_dm: int, height_cm: int) -> float:
+    speed, distance, height = speed_dm / 10.0, distance_dm / 10.0, height_cm / 100.0
+    lo, hi = -0.3, 0.7
+    if flight_range(speed, hi, height) < distance:
+        return hi
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        if flight_range(speed, mid, height) < distance:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def launch_elevation(speed: float, distance: float, height: float) -> float:
+    """The low elevation that lands a return at ``distance`` (bisection on :func:`flight_range`).
+
+    Memoised on 0.1 m/s, 0.1 m and 1 cm: replans of one flight ask nearly the same question.
+    """
+    return _elevation(round(speed * 10.0), round(distance * 10.0), round(height * 100.0))
+
+
+def outgoing(v_ball: F64, V: F64, n: F64, e: float) -> F64:
+    """The planner's impact law at the string centre: ``v_in + (1 + e) ((V - v_in) . n) n``."""
+    return v_ball + (1.0 + e) * ((V - v_ball) @ n) * n
+
+
+def aim_face(q_c: F64, chair: tuple[float, float, float], v_ball: F64, cfg: InterceptConfig, *,
+             elevation: bool = True) -> tuple[F64, F64, F64]:
+    """Palm yaw for the face angle that sends the ball toward the aim point.
+
+    The face turns only about the shaft, so its normal is searched on that circle for the outgoing
+    velocity (planner's impact law) nearest to the direction that lands at the aim point (drag
+    included). Returns (q_c with the palm yaw, racket velocity V, outgoing ball velocity).
+    """
     qd_c = joint_velocity_at_contact(cfg.shape)
     Ts = wam.frames(q_c)
     world = wam.chair_pose(*chair) @ wam.MOUNT
     V = world.R @ (wam.jacobian_from_frames(Ts)[:3] @ qd_c)
     face = wam.face_from_tool(Ts[-1]).transformed(world)
-    P = face.centre
+    P, L = face.centre, face.long_axis
     aim = np.asarray(cfg.aim_point, dtype=float)
     horiz = aim[:2] - P[:2]
-    R = float(np.linalg.norm(horiz))
-    h_dir = horiz / max(R, 1e-9)
+    dist = float(np.linalg.norm(horiz))
+    h_dir = horiz / max(dist, 1e-9)
     e = cfg.racket_cor
-    n = V / max(float(np.linalg.norm(V)), 1e-9)
-    for _ in range(4):
-        v_out = v_ball + (1.0 + e) * float((V - v_ball) @ n) * n
-        s = max(float(np.linalg.norm(v_out)), 1.0)
-        k = GRAVITY_MPS2 * R * R / (2.0 * s * s)
-        disc = R * R - 4.0 * k * (k - (P[2] - aim[2]))
-        tan_th = (R - math.sqrt(disc)) / (2.0 * k) if disc >= 0.0 and k > 1e-9 else 1.0
-        d = np.array([h_dir[0], h_dir[1], tan_th])
-        d /= np.linalg.norm(d)
-        m = s * d - v_ball
-        n = m / max(float(np.linalg.norm(m)), 1e-9)
-    # The face can only turn about the shaft: use the part of n perpendicular to it.
-    n = n - float(n @ face.long_axis) * face.long_axis
-    n /= max(float(np.linalg.norm(n)), 1e-9)
+    a = V - float(V @ L) * L
+    a /= max(float(np.linalg.norm(a)), 1e-9)
+    b = np.cross(L, a)
+    ns = np.outer(np.cos(_PHI), a) + np.outer(np.sin(_PHI), b)  # candidate normals (n ~ -n)
+    rel = (V - v_ball) @ ns.T
+    outs = v_ball + (1.0 + e) * rel[:, None] * ns
+    speeds = np.linalg.norm(outs, axis=1)
+    best = outs[int(np.argmax(outs @ np.array([h_dir[0], h_dir[1], 0.0]) / speeds))]
+    n = ns[int(np.argmax(outs @ np.array([h_dir[0], h_dir[1], 0.0]) / speeds))]
+    for _ in range(2 if elevation else 0):
+        s = float(np.linalg.norm(best))
+        th = launch_elevation(s, dist, float(P[2] - aim[2]))
+        d = np.array([h_dir[0] * math.cos(th), h_dir[1] * math.cos(th), math.sin(th)])
+        k = int(np.argmax(outs @ d / speeds))
+        n, best = ns[k], outs[k]
     R6 = world.R @ Ts[6][:3, :3]
     q7 = math.atan2(float(n @ R6[:, 1]), float(n @ R6[:, 0]))
     # n and -n hit the same way (the law is even in n): take the one nearer zero palm yaw.
     q7 = wrap_angle(q7 + math.pi) if abs(q7) > math.pi / 2 else q7
     out = q_c.copy()
     out[PALM_YAW] = q7
-    return out, V
+    return out, V, best
 
 
 def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg: InterceptConfig) -> Contact:
@@ -170,25 +228,32 @@ def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg:
     shape = cfg.shape
     yaw = cfg.chair_yaw_rad
     Rz = rot_z(yaw)
-    # Aim azimuth -> base yaw at contact: racket velocity azimuth = chair yaw + mount yaw + q1 + pi/2.
+    # Aim azimuth -> base yaw at contact: racket velocity azimuth = chair yaw + mount yaw + q1 + pi/2;
+    # then corrected once by the azimuth the face actually achieves.
     aim = np.asarray(cfg.aim_point, dtype=float)
     beta = math.atan2(aim[1] - point[1], aim[0] - point[0])
     q1 = wrap_angle(beta - yaw - wam.WAM_MOUNT_YAW - math.pi / 2)
-    q1 = min(max(q1, -cfg.max_aim_yaw_rad), cfg.max_aim_yaw_rad)
+    q_c = np.zeros(7)
+    V = v_out = np.zeros(3)
     p, v, t = point.copy(), velocity.copy(), t_cross
-    q2: float | None = None
-    p_c = np.zeros(3)
-    for _ in range(3):
-        if p[2] < cfg.min_height_m:
-            return _refused(f"contact height {p[2]:.2f} m below the minimum {cfg.min_height_m:.3f} m", p, v, t)
-        q2, why = solve_shoulder_pitch(float(p[2]), shape, cfg)
-        if q2 is None:
-            return _refused(why, p, v, t)
-        p_c = Rz @ centre_in_chair(shape, q1, q2)
-        p, v, t = ball_at_x(point, velocity, t_cross, chair_x + float(p_c[0]))
-    assert q2 is not None
-    chair = (chair_x, float(p[1] - p_c[1]), yaw)
-    q_c, V = aim_face(contact_q(shape, q1, q2), chair, v, cfg)
+    chair = (chair_x, 0.0, yaw)
+    for outer in range(2):
+        q1 = min(max(q1, -cfg.max_aim_yaw_rad), cfg.max_aim_yaw_rad)
+        q2: float | None = None
+        p_c = np.zeros(3)
+        for _ in range(3):
+            if p[2] < cfg.min_height_m:
+                return _refused(f"contact height {p[2]:.2f} m below the minimum {cfg.min_height_m:.3f} m", p, v, t)
+            q2, why = solve_shoulder_pitch(float(p[2]), shape, cfg)
+            if q2 is None:
+                return _refused(why, p, v, t)
+            p_c = Rz @ centre_in_chair(shape, q1, q2)
+            p, v, t = ball_at_x(point, velocity, t_cross, chair_x + float(p_c[0]))
+        assert q2 is not None
+        chair = (chair_x, float(p[1] - p_c[1]), yaw)
+        q_c, V, v_out = aim_face(contact_q(shape, q1, q2), chair, v, cfg)
+        if outer == 0:
+            q1 -= wrap_angle(math.atan2(v_out[1], v_out[0]) - math.atan2(aim[1] - p[1], aim[0] - p[0]))
     return Contact(True, "", p, t, q_c, chair, V, v)
 
 
