@@ -116,3 +116,8 @@ def test_chair_travel_time() -> None:
     # 0.71 m from rest to rest at 1.42 / 1.60 m/s^2 (the paper's "0.71 m" is from a standing start, 1 s).
     assert chair_travel_time(0.71, 1.42, 1.60, 2.0) < 1.5
     assert chair_travel_time(4.0, 1.42, 1.60, 2.0) > 4.0 / 2.0
+    # Already moving toward the goal at 1 m/s with 0.5 m to go: 0.8 s, not the 1.15 s from rest.
+    assert chair_travel_time(0.5, 1.42, 1.60, 2.0, 1.0) < 0.85 < chair_travel_time(0.5, 1.42, 1.60, 2.0)
+    # Moving away, or too fast to stop: longer than from rest.
+    assert chair_travel_time(0.5, 1.42, 1.60, 2.0, -1.0) > chair_travel_time(0.5, 1.42, 1.60, 2.0)
+    assert chair_travel_time(0.2, 1.42, 1.60, 2.0, 2.0) > 2.0 / 1.60

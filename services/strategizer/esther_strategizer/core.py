@@ -80,14 +80,22 @@ class Active:
     triggered: bool = False
 
 
-def chair_travel_time(d: float, accel: float, decel: float, v_max: float) -> float:
-    """Time to move ``d`` metres from rest to rest with a trapezoidal speed profile."""
-    d = abs(d)
-    v_peak = math.sqrt(2.0 * d * accel * decel / (accel + decel))
-    if v_peak <= v_max:
-        return v_peak / accel + v_peak / decel
-    d_ramp = v_max * v_max / (2.0 * accel) + v_max * v_max / (2.0 * decel)
-    return v_max / accel + v_max / decel + (d - d_ramp) / v_max
+def chair_travel_time(d: float, accel: float, decel: float, v_max: float, v0: float = 0.0) -> float:
+    """Time to move ``d`` metres and stop, starting at speed ``v0`` along the same axis (trapezoid)."""
+    s = 1.0 if d >= 0.0 else -1.0
+    D, u0, t = abs(d), s * v0, 0.0
+    if u0 < 0.0:  # moving away: brake first
+        t += -u0 / decel
+        D += u0 * u0 / (2.0 * decel)
+        u0 = 0.0
+    stop = u0 * u0 / (2.0 * decel)
+    if stop > D:  # too fast to stop in time: stop, then come back from rest
+        return t + u0 / decel + chair_travel_time(stop - D, accel, decel, v_max)
+    vp = math.sqrt((2.0 * D * accel * decel + u0 * u0 * decel) / (accel + decel))
+    if vp <= v_max:
+        return t + (vp - u0) / accel + vp / decel
+    d_ramps = (v_max * v_max - u0 * u0) / (2.0 * accel) + v_max * v_max / (2.0 * decel)
+    return t + (v_max - u0) / accel + v_max / decel + (D - d_ramps) / v_max
 
 
 class StrategizerCore:
@@ -196,7 +204,9 @@ class StrategizerCore:
             return out
         # Can the chair be there in time?
         d = c.chair[1] - self.base.y
-        need = chair_travel_time(d, self.cfg.chair_accel_mps2, self.cfg.chair_decel_mps2, self.cfg.chair_speed_mps)
+        v_y = self.base.v * math.sin(self.base.yaw)  # the chair drives along y when facing +-y
+        need = chair_travel_time(d, self.cfg.chair_accel_mps2, self.cfg.chair_decel_mps2, self.cfg.chair_speed_mps,
+                                 v_y)
         if goal_ok:
             self._maybe_goal(now, c, msg.flight_id, out)
         if need + self.cfg.chair_margin_s > c.t_contact - now:
