@@ -242,7 +242,7 @@ class CameraRigNode(Node):
         if det is None:
             return
         self.frames += 1
-        self._frame_times.append(frame.stamp)
+        self._frame_times.append(self.ctx.clock.now())
         res = det.process(frame.left, frame.right, frame.stamp)
         if res.fix is None:
             return
@@ -251,11 +251,9 @@ class CameraRigNode(Node):
 
     # --- health
     def rate_hz(self) -> float:
-        ts = self._frame_times
-        if len(ts) < 2 or ts[-1] <= ts[0]:
-            return 0.0
+        """Frames processed per second over the last 2 s (the achieved rate, not the camera's)."""
         now = self.ctx.clock.now()
-        recent = [t for t in ts if t >= now - 2.0] if self.s.camera.type != "replay" else list(ts)[-60:]
+        recent = [t for t in self._frame_times if t >= now - 2.0]
         if len(recent) < 2 or recent[-1] <= recent[0]:
             return 0.0
         return (len(recent) - 1) / (recent[-1] - recent[0])
