@@ -170,3 +170,39 @@ def test_localization_after_a_2m_dash_with_wheel_slip() -> None:
     print(f"2 m dash: {slips} slipping plant samples, final position error {err * 100:.2f} cm")
     assert st.x > 1.8
     assert err <= 0.03
+
+
+@pytest.mark.slow
+def test_goals_at_100_hz_through_the_whole_chain_respect_the_limits() -> None:
+    """Random goals jumping every 0.2-0.6 s and jittering every 10 ms; firmware, ODrive and plant in the loop.
+
+    The planner's wheel speeds (what the chair is asked to do) never break the driver's limits, and
+    the simulated chair never moves faster than the top speed.
+    """
+    import random
+
+    from bd_limits import violations
+
+    r = Rig()
+    refs: list[tuple[float, float]] = []
+    r.h.run_for(0.3)
+    assert r.request(s.RobotMode.AUTONOMOUS).accepted
+    orig = r.node.planner.step
+
+    def step(*a: Any, **k: Any) -> tuple[float, float]:
+        out = orig(*a, **k)
+        refs.append(out)
+        return out
+
+    r.node.planner.step = step  # type: ignore[method-assign]
+    rnd = random.Random(5)
+    for _ in range(12):
+        gx, gy, gyaw = rnd.uniform(-2, 2), rnd.uniform(-2, 2), rnd.uniform(-math.pi, math.pi)
+        for _ in range(rnd.randint(20, 60)):
+            r.goal(gx + rnd.uniform(-0.03, 0.03), gy + rnd.uniform(-0.03, 0.03), gyaw)
+            r.h.run_for(0.01)
+    lim = r.node.limits
+    assert len(refs) > 1000
+    assert not violations(refs, lim, 1.0 / r.node.st.control_rate_hz)
+    assert max(abs(row[4]) for row in r.world.trace) <= lim.speed_mps + 1e-6
+    assert r.node.link is not None and r.node.link.counters.rejected() == 0
