@@ -56,6 +56,11 @@ def measure(resolution: str, frames: int, rig_id: str, layout: str, seed: int = 
         out[f"{name}_ms_p50"] = float(np.percentile(a, 50))
         out[f"{name}_ms_p95"] = float(np.percentile(a, 95))
     out["frame_shape"] = list(frame.shape)
+    seen = 0
+    for k in range(frames):
+        proj = r.project_ball(ball(k / RATE_HZ % 0.7)[0])
+        seen += int(proj is not None and r.in_image(proj.left_px) and r.in_image(proj.right_px))
+    out["ball_in_both_eyes_share"] = seen / frames
     out["rigs_at_25hz_per_core"] = float(1000.0 / (RATE_HZ * out["ball_ms_p50"]))
     return out
 
