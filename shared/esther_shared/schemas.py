@@ -361,6 +361,7 @@ class TopicStats(BaseModel):
     direction: Literal["in", "out"]
     count: int = Field(ge=0)
     rejected: int = Field(ge=0, description="payloads that failed validation (inputs only)")
+    dropped: int = Field(default=0, ge=0, description="inputs dropped because the consumer's queue was full")
     rate_hz: NonNeg
     latency_p50_ms: NonNeg | None = Field(default=None, description="stamp to arrival, inputs only")
     latency_p99_ms: NonNeg | None = None

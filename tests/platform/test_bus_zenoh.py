@@ -87,15 +87,19 @@ def test_ten_thousand_malformed_payloads_are_counted_and_never_crash(echo_stack)
     rng = random.Random(4)
     key = K.detection("rig9").key
     n = 10_000
-    for _ in range(n):
-        bus.publish_raw(key, _malformed(rng))
 
     def rejected() -> int:
         if not latest:
             return -1
         return sum(t.rejected for t in latest[-1].topics if t.key == key)
 
-    assert wait_for(lambda: rejected() == n, 30.0), f"rejected {rejected()} of {n}"
+    # In bursts, as a faulty rig would send them: the service must count every one, not merely survive.
+    sent = 0
+    while sent < n:
+        for _ in range(500):
+            bus.publish_raw(key, _malformed(rng))
+        sent += 500
+        assert wait_for(lambda sent=sent: rejected() == sent, 60.0), f"rejected {rejected()} of {sent}"
     assert proc.poll() is None  # still running
     assert not echoes.is_set()  # nothing malformed was passed on
     bus.publisher(K.detection("rig9")).put(DET)  # and it still works

@@ -61,6 +61,7 @@ class _KeyCounters:
     direction: str
     count: int = 0
     rejected: int = 0
+    dropped: int = 0
     window_count: int = 0
     latencies_ms: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
     last_log: float = 0.0
@@ -109,6 +110,11 @@ class BusStats:
         if should_log:
             log.warning("rejected payload on %s (%d so far): %s", key, n, err)
 
+    def dropped_on(self, key: str) -> None:
+        with self._lock:
+            self._get(key, "in").dropped += 1
+            self.dropped += 1
+
     def rejected_count(self, key_expr: str = "**") -> int:
         with self._lock:
             return sum(c.rejected for (k, _), c in self._c.items() if key_matches(key_expr, k))
@@ -137,6 +143,7 @@ class BusStats:
                         direction="in" if direction == "in" else "out",
                         count=c.count,
                         rejected=c.rejected,
+                        dropped=c.dropped,
                         rate_hz=c.window_count / dt,
                         latency_p50_ms=p50,
                         latency_p99_ms=p99,
@@ -188,7 +195,7 @@ class Inbox(Generic[T]):
         arrival = self.bus.clock.now()
         with self._lock:
             if len(self._q) == self._q.maxlen:
-                self.bus.stats.dropped += 1
+                self.bus.stats.dropped_on(key)
             self._q.append((key, payload, arrival))
             if self._posted:
                 return
