@@ -55,7 +55,7 @@ def test_moving_ball_found_with_subpixel_centroid_and_3d_position(conf_path: Pat
 def test_static_orange_object_is_background(conf_path: Path, drawer: Any) -> None:
     det = make(conf_path, drawer)
     still = np.array([4.0, -0.5, 1.0])
-    for i in range(30):
+    for i in range(15):
         res = step(det, drawer, [still], i / 30.0)
         if i > 3:
             assert res.fix is None

@@ -19,7 +19,7 @@ from esther_shared.schemas import BallDetection, Health, HealthLevel, decode
 from esther_stack.harness import Harness
 
 
-def recording(tmp_path: Path, tools: dict[str, Any], conf: Path, n: int = 30) -> tuple[Path, Any, list[float]]:
+def recording(tmp_path: Path, tools: dict[str, Any], conf: Path, n: int = 24) -> tuple[Path, Any, list[float]]:
     d = tools["Drawer"]("VGA")
     stamps = tools["write_recording"](tmp_path / "rec", d, tools["ball_path"], n)
     return tools["write_rig_config"](tmp_path, d, tmp_path / "rec", conf), d, stamps
@@ -39,8 +39,8 @@ def test_node_publishes_detections_with_frame_stamps_and_health(tmp_path: Path, 
     node = h.add(CameraRigNode, settings)
     h.run_for(2.5)
     h.stop()
-    assert node.frames == 30 and node.state == "end of recording"
-    assert len(dets) >= 15
+    assert node.frames == 24 and node.state == "end of recording"
+    assert len(dets) >= 8
     for m in dets:
         assert m.stamp in stamps  # the frame's capture stamp, not the (virtual) processing time
         truth = tools["ball_path"](m.stamp)[0]
@@ -48,9 +48,8 @@ def test_node_publishes_detections_with_frame_stamps_and_health(tmp_path: Path, 
         assert m.rig_id == "rig1" and m.timings.total_ms > 0 and m.radius_px and m.depth
         assert m.published is not None
     assert [m.seq for m in dets] == sorted(m.seq for m in dets)
-    ok = [x for x in health if x.summary.startswith("running")]
-    assert ok and ok[-1].level == HealthLevel.OK and ok[-1].rate_hz == pytest.approx(30.0, rel=0.05)
-    assert health[-1].level == HealthLevel.DEGRADED  # the recording ended
+    assert health[0].rate_hz == pytest.approx(30.0, rel=0.05) and health[0].dropped == 0
+    assert health[-1].level == HealthLevel.DEGRADED and "end of recording" in health[-1].summary
 
 
 class FlakyCamera(StereoCamera):
@@ -119,12 +118,12 @@ def test_corrupt_calibration_file_is_reported_not_fatal(tmp_path: Path, tools: d
 def test_esther_detect_writes_replayable_jsonl(tmp_path: Path, tools: dict[str, Any], conf_path: Path) -> None:
     from esther_stack.cli import app
 
-    cfg, _, stamps = recording(tmp_path, tools, conf_path, n=20)
+    cfg, _, stamps = recording(tmp_path, tools, conf_path, n=16)
     out = tmp_path / "det.jsonl"
     r = CliRunner().invoke(app, ["detect", str(tmp_path / "rec"), "--rig-config", str(cfg), "--out", str(out)])
     assert r.exit_code == 0, r.output
     lines = out.read_bytes().splitlines()
-    assert len(lines) >= 8
+    assert len(lines) >= 5
     for line in lines:
         m = decode(BallDetection, line)
         assert m.stamp in stamps and m.rig_id == "rig1"

@@ -1,0 +1,39 @@
+"""Both calibrations end to end on frames rendered by the simulated court (slow: FHD rendering)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from esther_camera_rig.config import load_extrinsics
+from esther_shared.geometry import rotation_angle
+
+render = pytest.importorskip("esther_sim.render")
+
+
+@pytest.mark.slow
+def test_calibrate_rig_then_noise_on_the_simulated_court(tmp_path: Path) -> None:
+    from esther_stack.cli import app
+
+    cfg = tmp_path / "rigs" / "rig3.yaml"
+    r = CliRunner().invoke(app, ["calibrate", "rig", "--rig", "rig3", "--sim", "--rig-config", str(cfg),
+                                 "--frames", "3"])
+    assert r.exit_code == 0, r.output
+    truth = next(x for x in render.load_rigs("court") if x.id == "rig3").pose
+    ext = load_extrinsics(tmp_path / "rigs" / "rig3.extrinsics.yaml")
+    assert np.linalg.norm(ext.pose().t - truth.t) < 0.05
+    assert np.degrees(rotation_angle(ext.pose().R.T @ truth.R)) < 0.3
+    assert ext.reprojection_error_px is not None and ext.reprojection_error_px < 0.5 and ext.created
+    data = yaml.safe_load(cfg.read_text())
+    assert data["extrinsics_file"].endswith("rig3.extrinsics.yaml") and data["camera"]["type"] == "sim"
+    r = CliRunner().invoke(app, ["calibrate", "noise", "--rig", "rig3", "--sim", "--rig-config", str(cfg),
+                                 "--resolution", "HD"])
+    assert r.exit_code == 0, r.output
+    noise = yaml.safe_load(cfg.read_text())["noise"]
+    depth, lateral = noise["depth"], noise["lateral"]
+    D = 8.0
+    assert np.polyval(depth, D) > 20 * np.polyval(lateral, D) > 0  # depth dominates
