@@ -141,7 +141,7 @@ class BaseEkf:
                      np.array([[self.p.gyro_noise_rps ** 2]]))
 
     def wheels(self, t: float, v_meas: float, omega_meas: float, track_m: float) -> bool:
-        """Fuse wheel odometry; False (and slip raised) if it disagrees with the IMU-propagated speed."""
+        """Fuse wheel odometry; False (and slip raised) while its acceleration disagrees with the IMU's."""
         self.predict(t)
         p = self.p
         self._wheel_hist.append((t, v_meas))
