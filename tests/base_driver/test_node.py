@@ -27,6 +27,7 @@ class Rig:
         self.keys = k
         self.goal_pub = self.bus.publisher(k.base_goal)
         self.estop_pub = self.bus.publisher(k.estop)
+        self.release_pub = self.bus.publisher(k.estop_release)
         self.cmds: list[tuple[float, s.BaseCommand]] = []
         self.states: list[s.BaseState] = []
         self.modes: list[s.ModeState] = []
@@ -104,10 +105,11 @@ def test_estop_zeroes_at_once_and_releases_only_to_idle() -> None:
     assert all(c.left == 0.0 and c.right == 0.0 for _, c in r.cmds[i0:])
     rep = r.request(s.RobotMode.AUTONOMOUS)
     assert not rep.accepted and rep.mode == s.RobotMode.ESTOP
-    r.estop_pub.put(s.EStop(stamp=r.h.now, engaged=False, source="intruder"))
+    r.estop_pub.put(s.EStop(stamp=r.h.now, engaged=False, source="ops"))  # not the release key
+    r.release_pub.put(s.EStop(stamp=r.h.now, engaged=False, source="intruder"))
     r.h.run_for(0.05)
     assert r.node.mode == s.RobotMode.ESTOP
-    r.estop_pub.put(s.EStop(stamp=r.h.now, engaged=False, source="ops"))
+    r.release_pub.put(s.EStop(stamp=r.h.now, engaged=False, source="ops"))
     r.h.run_for(0.05)
     assert r.node.mode == s.RobotMode.IDLE
     assert r.request(s.RobotMode.AUTONOMOUS).accepted

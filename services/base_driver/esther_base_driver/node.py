@@ -90,7 +90,7 @@ class BaseDriverSettings(ServiceSettings):
     initial_x: float = 0.0
     initial_y: float = 0.0
     initial_yaw: float = 0.0
-    # Who may release an E-stop (EStop.source).
+    # Who may release an E-stop (EStop.source, on keys.estop_release; the router's ACL guards the key).
     estop_release_sources: tuple[str, ...] = ("ops",)
     mode_period_s: float = Field(default=1.0, gt=0.0)
 
@@ -149,6 +149,7 @@ class BaseDriverNode(Node):
         self.pub_mode = ctx.bus.publisher(k.mode)
         ctx.bus.subscribe(k.base_goal, self.on_goal, latest_only=True)
         ctx.bus.subscribe(k.estop, self.on_estop)
+        ctx.bus.subscribe(k.estop_release, self.on_estop_release)
         ctx.bus.serve(k.mode_request, self.on_mode_request)
         if st.use_sim_imu:
             ctx.bus.subscribe(k.sim_chair_imu, self.on_imu)
@@ -224,6 +225,14 @@ class BaseDriverNode(Node):
     def on_estop(self, msg: s.EStop, key: str) -> None:
         if msg.engaged:
             self.engage_estop(msg.source, msg.reason)
+        else:
+            self.ctx.log.warning("E-stop release from %r on %s ignored: releases go to %s", msg.source, key,
+                                 self.ctx.keys.estop_release.key)
+
+    def on_estop_release(self, msg: s.EStop, key: str) -> None:
+        """Releases arrive on their own key (the router lets only operations publish there)."""
+        if msg.engaged:
+            self.engage_estop(msg.source, msg.reason)  # an engage is an engage, wherever it comes
         elif msg.source in self.st.estop_release_sources:
             self.release_estop(msg.source)
         else:

@@ -55,7 +55,7 @@ def estop(
     bus, sched = _bus(connect)
     try:
         keys = Keys()
-        pub = bus.publisher(keys.estop)
+        pub = bus.publisher(keys.estop_release if release else keys.estop)
         msg = s.EStop(stamp=time.time(), engaged=not release, source="ops", reason=reason[:200])
         alive = bus.alive_now(f"{keys.root}/alive/base_driver/*", timeout_s=1.0)
         for _ in range(3):  # a few copies: a lost sample must not lose an E-stop
