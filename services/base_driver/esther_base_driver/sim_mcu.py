@@ -81,11 +81,17 @@ class SimRc:
         self.steer_us = settings.rc_steer_us
         self._clock = clock
         self._idle_until = clock.now() + settings.rc_boot_idle_ms / 1e3
+        # The operator holds the switch at idle until the firmware has read it a few times: on a
+        # loaded machine the first firmware loop may come later than rc_boot_idle_ms after boot.
+        self._idle_reads = 3
 
     def widths(self) -> list[int | None]:
         if not self.connected:
             return [None, None, None, None]
-        switch = "idle" if self._clock.now() < self._idle_until else self.switch
+        holding = self._clock.now() < self._idle_until or self._idle_reads > 0
+        if self._idle_reads > 0:
+            self._idle_reads -= 1
+        switch = "idle" if holding else self.switch
         return [self.steer_us, self.throttle_us, SWITCH_US[switch], ESTOP_US[self.estop]]
 
 
