@@ -131,9 +131,13 @@ def grants(keys: Keys, identity: str, simulation: bool = False) -> Grants:
     return g
 
 
-def _allowed(g: Grants) -> list[tuple[str, list[str], list[str], list[str]]]:
+def _allowed(keys: Keys, g: Grants) -> list[tuple[str, list[str], list[str], list[str]]]:
     """(rule suffix, messages, flows, key expressions) that implement one identity's grants."""
     rules = []
+    if g.publish or g.query:
+        # A client sends a publication or query only when it knows of a matching subscriber or
+        # queryable: it must be told of them (declarations only: what they receive is filtered).
+        rules.append(("matching", ["declare_subscriber", "declare_queryable"], ["egress"], [f"{keys.root}/**"]))
     if g.publish:
         rules.append(("publish", ["put", "delete"], ["ingress"], g.publish))
     if g.subscribe:
@@ -175,7 +179,7 @@ def access_control(keys: Keys, rigs: Sequence[str], simulation: bool = False,
     for ident, cns in aliases.items():
         g = grants(keys, ident, simulation)
         ids = []
-        for suffix, messages, flows, key_exprs in _allowed(g):
+        for suffix, messages, flows, key_exprs in _allowed(keys, g):
             rid = f"{ident}:{suffix}"
             rules.append({"id": rid, "permission": "allow", "messages": messages, "flows": flows,
                           "key_exprs": sorted(set(key_exprs))})

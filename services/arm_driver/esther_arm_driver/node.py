@@ -73,6 +73,7 @@ class ArmDriverNode(Node):
         self._last_status: tuple[s.ArmStatus, str] | None = None
         bus.subscribe(k.arm_command, self._on_command)
         bus.subscribe(k.estop, self._on_estop)
+        bus.subscribe(k.estop_release, self._on_estop_release)
         self.ctx.scheduler.call_every(1.0 / st.rate_hz, self._tick)
         self.ctx.scheduler.call_every(1.0, self._reconnect)
 
@@ -112,7 +113,15 @@ class ArmDriverNode(Node):
             event(self.ctx.log, "trajectory accepted", plan_id=cmd.plan_id, start=cmd.start,
                   duration_s=round(cmd.points[-1].t - cmd.points[0].t, 4), points=len(cmd.points))
 
-    def _on_estop(self, msg: s.EStop, _key: str) -> None:
+    def _on_estop(self, msg: s.EStop, key: str) -> None:
+        if not msg.engaged:  # anyone may publish here: releases count only on keys.estop_release
+            event(self.ctx.log, "E-stop release ignored", source=msg.source, key=key)
+            return
+        self.core.on_estop(msg, self.ctx.clock.now())
+        event(self.ctx.log, "E-stop", engaged=msg.engaged, source=msg.source, reason=msg.reason)
+
+    def _on_estop_release(self, msg: s.EStop, _key: str) -> None:
+        """Releases (and engages) on the key the router lets only the operations identity publish."""
         self.core.on_estop(msg, self.ctx.clock.now())
         event(self.ctx.log, "E-stop", engaged=msg.engaged, source=msg.source, reason=msg.reason)
 
