@@ -18,28 +18,15 @@ import typer
 from esther_stack.cli import app, bench_app, fail
 
 ROUTER_HELP = "router endpoint, e.g. tcp/192.168.1.10:7447"
+CERTS_HELP = "mTLS as ops: directory with ca.pem, ops.pem, ops.key (esther certs init); default $ESTHER_CERTS"
 
 
-def _bus(connect: str | None) -> Any:
-    from esther_shared.bus.settings import BusSettings
-    from esther_shared.bus.zenoh_bus import ZenohBus
-    from esther_shared.scheduler import ThreadScheduler
+def _bus(connect: str | None, certs: Path | None = None) -> Any:
+    """(bus, scheduler), as the ``ops`` identity over mTLS when ``certs`` (or $ESTHER_CERTS) is given;
+    a one-line error when no router answers."""
+    from esther_stack.commands.ops import open_cli_bus
 
-    sched = ThreadScheduler(name="cli")
-    sched.start()
-    # An operator's command must fail fast when there is no router, not wait for one.
-    settings = BusSettings(connect=[connect], connect_timeout_ms=2000) if connect else BusSettings(
-        connect_timeout_ms=2000)
-    try:
-        bus = ZenohBus(settings, sched)
-    except Exception as exc:
-        sched.stop()
-        raise fail(f"cannot reach the router at {', '.join(settings.connect)}: {exc}", code=1) from None
-    if not bus.router_connected():
-        bus.close()
-        sched.stop()
-        raise fail(f"no router at {', '.join(settings.connect)} (start one: esther router)", code=1)
-    return bus, sched
+    return open_cli_bus(connect, certs)
 
 
 @app.command()
@@ -47,12 +34,13 @@ def estop(
     release: Annotated[bool, typer.Option("--release", help="release the E-stop (the robot goes to idle)")] = False,
     reason: Annotated[str, typer.Option(help="why, for the log")] = "",
     connect: Annotated[str | None, typer.Option("--connect", help=ROUTER_HELP)] = None,
+    certs: Annotated[Path | None, typer.Option("--certs", help=CERTS_HELP)] = None,
 ) -> None:
     """Engage the emergency stop (wheels commanded to zero), or release it into idle."""
     from esther_shared import schemas as s
     from esther_shared.keys import Keys
 
-    bus, sched = _bus(connect)
+    bus, sched = _bus(connect, certs)
     try:
         keys = Keys()
         pub = bus.publisher(keys.estop_release if release else keys.estop)
@@ -76,6 +64,7 @@ def mode(
     target: Annotated[str, typer.Argument(help="idle | manual | autonomous")],
     connect: Annotated[str | None, typer.Option("--connect", help=ROUTER_HELP)] = None,
     timeout_s: Annotated[float, typer.Option(help="wait this long for the base driver's reply")] = 2.0,
+    certs: Annotated[Path | None, typer.Option("--certs", help=CERTS_HELP)] = None,
 ) -> None:
     """Ask the base driver for a mode; prints its reply (autonomous needs the RC switch at autonomous)."""
     from esther_shared import schemas as s
@@ -87,7 +76,7 @@ def mode(
         raise fail(f"unknown mode {target!r}: idle, manual or autonomous") from None
     if want == s.RobotMode.ESTOP:
         raise fail("use `esther estop` for the emergency stop")
-    bus, sched = _bus(connect)
+    bus, sched = _bus(connect, certs)
     try:
         replies = bus.query(Keys().mode_request, s.ModeRequest(stamp=time.time(), mode=want, requester="ops"),
                             timeout_s=timeout_s)
