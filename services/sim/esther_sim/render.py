@@ -803,7 +803,7 @@ class StereoRenderer:
             (x, y), r, hgt = dis.position, dis.radius_m, dis.height_m
         zs = np.linspace(0.0, hgt, 5)
         pts = np.array([[x, y, z] for z in zs])
-        return self._bbox(view, pts, r * 1.2)
+        return self._bbox(view, pts, r)  # _bbox pads by 20 % and 3 px
 
     @staticmethod
     def _trace_distractor(dis: Distractor, t: float, o: F64, dirs: F64) -> tuple[F64, F64]:
