@@ -125,7 +125,7 @@ class StrokeRig(Node):
     def _step(self) -> None:
         now = self.ctx.clock.now()
         tr = self.trial
-        near = tr is not None and abs(now - tr["truth"].t) < 0.2
+        near = tr is not None and abs(now - tr["truth"].t) < 0.36
         # Fine steps only around contact, where the closest approach is measured.
         dt = self.st.plant_step_ms / 1e3 if near else 1e-3
         while self.plant.t < now - 1e-12:
@@ -158,7 +158,8 @@ class StrokeRig(Node):
 
     def _measure(self, t: float) -> None:
         tr = self.trial
-        if tr is None or t < tr["truth"].t - 0.15 or t > tr["truth"].t + 0.15:
+        # Slow balls (2 m/s after the bounce) meet the racket up to ~0.2 s from the plane.
+        if tr is None or abs(t - tr["truth"].t) > 0.35:
             return
         ball = np.asarray(tr["flight"].state(t).position)
         chair = (self.chair[0], self.chair[1], self.chair[2])
