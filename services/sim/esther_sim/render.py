@@ -732,7 +732,7 @@ class StereoRenderer:
         xs = slice(x0 + e * self.width, x1 + e * self.width)
         if noise:
             # The patch's noise at its own (composited) values, drawn afresh.
-            n = self.rng.standard_normal(lit.shape)
+            n = self.rng.standard_normal(lit.shape, dtype=np.float32)
             out = np.clip(lit, NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN) + n * self._sigma_of(lit.astype(np.float32))
         else:
             out = lit
