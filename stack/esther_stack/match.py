@@ -79,7 +79,9 @@ def service_plan(cfg: MatchConfig) -> list[tuple[str, str, dict[str, Any]]]:
         ("base_driver", "base_driver", {"bus": bus, "link": {"type": "sim", "rc_switch": "autonomous"},
                                         "initial_x": x, "initial_y": y, "initial_yaw": yaw,
                                         "lidar": {"enabled": cfg.with_lidar}}),
-        ("arm_driver", "arm_driver", {"bus": bus, "backend": {"type": "sim"}}),
+        # Eleven processes on two cores stall the world's 500 Hz arm feedback now and then: the simulated
+        # match gives the driver 250 ms before it calls the link lost (a court's WAM keeps 50 ms).
+        ("arm_driver", "arm_driver", {"bus": bus, "backend": {"type": "sim"}, "feedback_timeout_ms": 250.0}),
     ]
     for name, _service, settings in plan:
         for k, v in cfg.overrides.get(name, {}).items():

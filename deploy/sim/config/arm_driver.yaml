@@ -5,3 +5,4 @@ bus:
   connect:
   - tcp/127.0.0.1:7447
   robot: esther
+feedback_timeout_ms: 250.0

@@ -130,6 +130,9 @@ def sim(  # noqa: PLR0917 - typer options
 
     sup = Supervisor(folder / "logs")
     died: list[str] = []
+    mode_now: list[s.ModeState | None] = [None]
+    requests = [0]
+    drops: list[str] = []
     typer.echo(f"esther sim: {scen}, {trials} trials, seed {seed}; report in {folder}", err=True)
     with Router(RouterSettings(listen=[endpoint])), sup.running():
         sched = ThreadScheduler(name="observer")
@@ -144,6 +147,7 @@ def sim(  # noqa: PLR0917 - typer options
             obs.subscribe(keys.sim_truth, locked(rec.truth), latest_only=True)
             obs.subscribe(keys.ball_state, locked(rec.state), latest_only=True)
         obs.watch_alive(keys.all_alive, lambda k, a: alive.add(k) if a else alive.discard(k))
+        obs.subscribe(keys.mode, lambda m, k: mode_now.__setitem__(0, m))
         plan = service_plan(cfg)
         for name, service, settings in plan:
             settings = dict(settings, bus={"robot": cfg.robot, "connect": [endpoint]})
@@ -161,12 +165,8 @@ def sim(  # noqa: PLR0917 - typer options
                 died.append(f"services not up after 60 s: {', '.join(missing)}")
             if not died:
                 typer.echo(f"  all {len(expected)} services up; requesting autonomous mode", err=True)
-                replies = obs.query(keys.mode_request, s.ModeRequest(stamp=time.time(), mode=s.RobotMode.AUTONOMOUS,
-                                                                      requester="ops"), timeout_s=5.0)
-                if not replies or not replies[0].accepted:
-                    why = replies[0].reason if replies else "no reply from the base driver"
-                    typer.echo(f"  autonomous mode refused: {why}", err=True)
                 limit = time.monotonic() + (timeout_s or trials * 30.0 + 60.0)
+                next_request = 0.0
                 while not finished.wait(0.5):
                     if (deaths := sup.deaths()):
                         died += [f"{d.name} exited with {d.exit_code}:\n{d.log_tail}" for d in deaths]
@@ -174,6 +174,23 @@ def sim(  # noqa: PLR0917 - typer options
                     if time.monotonic() > limit:
                         died.append("timed out before every trial ended")
                         break
+                    # The operator's part: ask for autonomy, and ask again if the robot dropped out of
+                    # it (never after an E-stop). Each drop is reported.
+                    m = mode_now[0]
+                    if (m is None or m.mode == s.RobotMode.IDLE) and time.monotonic() >= next_request:
+                        next_request = time.monotonic() + 2.0
+                        if m is not None and requests[0]:
+                            drops.append(f"{m.stamp:.3f}: {m.source} {m.reason}".strip())
+                            typer.echo(f"  robot left autonomous mode ({m.source}: {m.reason}); asking again",
+                                       err=True)
+                        replies = obs.query(keys.mode_request, s.ModeRequest(
+                            stamp=time.time(), mode=s.RobotMode.AUTONOMOUS, requester="ops"), timeout_s=5.0)
+                        requests[0] += 1
+                        if not replies or not replies[0].accepted:
+                            why = replies[0].reason if replies else "no reply from the base driver"
+                            typer.echo(f"  autonomous mode refused: {why}", err=True)
+                        else:
+                            mode_now[0] = s.ModeState(stamp=replies[0].stamp, mode=replies[0].mode, source="ops")
         except KeyboardInterrupt:
             died.append("interrupted (Ctrl-C)")
         finally:
@@ -197,6 +214,7 @@ def sim(  # noqa: PLR0917 - typer options
                        "capture_to_observer_prediction": pct(stamps["prediction_ms"])},
         "services": latency_summary(log.stats, keys),
         "problems": died,
+        "autonomy_drops": drops,
     }
     from esther_sim.reach import nominal_contact_y
 
