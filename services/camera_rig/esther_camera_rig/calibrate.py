@@ -94,13 +94,15 @@ def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5) -> F64 |
     white margin is unbiased under symmetric blur, and a line through many of them averages noise.
     """
     g = np.asarray(gray, dtype=np.float32)
-    side = float(np.mean([np.linalg.norm(corners[(k + 1) % 4] - corners[k]) for k in range(4)]))
-    cell = side / 8.0  # tag36h11: 6x6 data bits inside a one-cell black border
-    if cell < 1.5:
-        return None
-    offs = np.arange(-0.75 * cell, 0.75 * cell + 1e-9, 0.25, dtype=np.float32)
+    sides = [float(np.linalg.norm(corners[(k + 1) % 4] - corners[k])) for k in range(4)]
     lines = []
     for k in range(4):
+        # The cell size across edge k (tag36h11: 6x6 data bits inside a one-cell black border) is
+        # set by the two edges beside it: a tag seen obliquely has narrower cells one way.
+        cell = (sides[(k + 1) % 4] + sides[(k + 3) % 4]) / 16.0
+        if cell < 1.5:
+            return None
+        offs = np.arange(-0.75 * cell, 0.75 * cell + 1e-9, 0.25, dtype=np.float32)
         c0, c1 = corners[k], corners[(k + 1) % 4]
         L = float(np.linalg.norm(c1 - c0))
         d = (c1 - c0) / L
@@ -137,7 +139,7 @@ def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5) -> F64 |
             return None
         u = np.linalg.solve(A, np.array([x2 - x1, y2 - y1], dtype=float))
         out[k] = (x1 + u[0] * vx1, y1 + u[0] * vy1)
-    if np.max(np.linalg.norm(out - corners, axis=1)) > max(2.0, 0.5 * cell):
+    if np.max(np.linalg.norm(out - corners, axis=1)) > max(2.0, np.mean(sides) / 16.0):
         return None  # the fit wandered: keep the detector's corners
     return out
 

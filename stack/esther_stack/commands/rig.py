@@ -583,13 +583,27 @@ def _false_run(srig: Any, resolution: str, workdir: Path, minutes: float, seed: 
     """Ball-free footage with a person walking and an orange object: every fix is a false detection."""
     import numpy as np
 
-    from esther_camera_rig.sim_camera import person_walking
     from esther_sim import render
 
     det, _ = _sim_detector(srig, resolution, workdir)
     renderer = render.StereoRenderer(srig, resolution, seed=seed)
-    person = render.Person(person_walking)
-    orange = render.OrangeObject((6.0, 3.5))
+    # In the rig's view: the person paces across it 5 m out, the orange cone stands 7 m out.
+    fwd = srig.pose.R[:, 2].copy()
+    fwd[2] = 0.0
+    fwd /= np.linalg.norm(fwd)
+    left = np.array([-fwd[1], fwd[0], 0.0])
+    ground = srig.pose.t.copy()
+    ground[2] = 0.0
+    cone = ground + 7.0 * fwd + 1.0 * left
+
+    def pacing(t: float) -> tuple[float, float]:
+        u = (1.2 * t) % 8.0
+        s = -2.0 + (u if u < 4.0 else 8.0 - u)
+        p = ground + 5.0 * fwd + s * left
+        return float(p[0]), float(p[1])
+
+    person = render.Person(pacing)
+    orange = render.OrangeObject((float(cone[0]), float(cone[1])))
     fps = 30.0
     n = int(minutes * 60 * fps)
     false = 0
@@ -623,6 +637,7 @@ def bench_vision(  # noqa: PLR0917 - typer options
     false_minutes: Annotated[float, typer.Option("--false-minutes", min=0.0, help="ball-free footage")] = 5.0,
     false_resolution: Annotated[str, typer.Option("--false-resolution", help="its resolution")] = "VGA",
     seed: int = 0,
+    sections: Annotated[str, typer.Option(help="comma list of: speed, depth, false")] = "speed,depth,false",
 ) -> None:
     """Per resolution: ms per stereo pair by stage and pairs/s on one core; on rendered sequences with
     truth: centroid error, 3D error against distance (PNG), recall, false detections."""
@@ -638,7 +653,8 @@ def bench_vision(  # noqa: PLR0917 - typer options
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         per_res: dict[str, Any] = {}
-        for res in ("FHD", "HD", "VGA"):
+        wanted = {x.strip() for x in sections.split(",")}
+        for res in ("FHD", "HD", "VGA") if "speed" in wanted else ():
             typer.echo(f"[{res}] flights with the rig's exposure ...", err=True)
             blurred = _sequence_run(srig, res, work, flights, None, seed=seed)
             typer.echo(f"[{res}] unblurred (zero exposure) ...", err=True)
@@ -651,21 +667,23 @@ def bench_vision(  # noqa: PLR0917 - typer options
                             "centroid_rms_px_unblurred": sharp["centroid_rms_px"],
                             "recall_ge10px_unblurred": sharp["recall_ge10px"]}
         result["per_resolution"] = per_res
-        typer.echo("[FHD] rail 3-11 m ...", err=True)
-        result["depth"] = _depth_run(srig, "FHD", work, seed, png)
-        if false_minutes > 0:
+        if "depth" in wanted:
+            typer.echo("[FHD] rail 3-11 m ...", err=True)
+            result["depth"] = _depth_run(srig, "FHD", work, seed, png)
+        if false_minutes > 0 and "false" in wanted:
             typer.echo(f"[{false_resolution}] {false_minutes} min of ball-free footage ...", err=True)
             result["false"] = _false_run(srig, false_resolution, work, false_minutes, seed)
+    paper_band_8 = PAPER_DEPTH_BANDS[8.05][1] - PAPER_DEPTH_BANDS[8.05][0]
     result["goals"] = {"pairs_per_s_FHD": 30, "pairs_per_s_HD": 60, "centroid_rms_px_unblurred": 0.5,
-                       "err3d_at_8m_m": result["depth"]["goal_err3d_at_8m_m"], "recall_ge10px": 0.99,
-                       "false_detections": 0}
+                       "err3d_at_8m_m": paper_band_8 / 2.0, "recall_ge10px": 0.99, "false_detections": 0}
     for res, r in per_res.items():
         typer.echo(f"{res:>4}: rectify {r['rectify_ms']:.2f} ms, detect {r['detect_ms']:.2f} ms, stereo "
                    f"{r['stereo_ms']:.2f} ms, total {r['total_ms']:.2f} ms -> {r['pairs_per_s']:.0f} pairs/s "
                    f"(cpu {r['pairs_per_s_cpu']:.0f}); recall >=10px {r['recall_ge10px']}, "
                    f"centroid rms {r['centroid_rms_px_unblurred']} px unblurred / "
                    f"{r['centroid_rms_px_blurred']} blurred")
-    d = result["depth"]
+    d = result.get("depth") or {"detections": 0, "err3d_at_8m_p95_m": None, "goal_err3d_at_8m_m": 0.0,
+                                 "png": None, "bins": []}
     typer.echo(f"depth: {d['detections']} fixes, 3D error at 8 m p95 {d['err3d_at_8m_p95_m']} m "
                f"(goal <= {d['goal_err3d_at_8m_m']:.2f}); figure {d['png']}")
     for b in d["bins"]:
