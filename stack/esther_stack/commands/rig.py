@@ -63,17 +63,6 @@ def _sim_rig(layout: str, rig_id: str) -> Any:
     raise fail(f"layout {layout!r} has no rig {rig_id!r} (has {', '.join(r.id for r in rigs)})")
 
 
-def _sim_box_file(layout: str) -> Path:
-    from esther_shared.config import read_mapping
-    from esther_sim import render
-
-    lp = render.layout_path(layout)
-    name = read_mapping(lp).get("calibration_box")
-    if not name:
-        raise fail(f"layout {lp} names no calibration_box")
-    return _resolve(str(name), lp.parent)
-
-
 def _ensure_sim_rig_config(cfg_path: Path, rig: Any, layout: str, resolution: str) -> Path:
     """Write the ZED file of a simulated rig and a rig config that runs it (keeps an existing config)."""
     from esther_sim.zedconf import write_zed_conf
@@ -113,8 +102,9 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
     resolution: ResOpt = "FHD",
     out: Annotated[Path | None, typer.Option("--out", help="extrinsics file (default: beside the config)")] = None,
     seed: Annotated[int, typer.Option(help="renderer noise seed (--sim)")] = 0,
-    turn_box: Annotated[bool, typer.Option(
-        "--turn-box/--layout-box", help="(--sim) turn the box on its spot to show the rig an edge (two faces)")] = True,
+    box_distance: Annotated[float, typer.Option(
+        "--box-distance", help="(--sim) set the box this far in front of the rig, an edge toward it (m); "
+        "0: the layout's spot, turned to show an edge")] = 7.0,
 ) -> None:
     """Find the AprilTag box over N frames, solve the left camera's pose, write the extrinsics file."""
     import numpy as np
@@ -133,22 +123,26 @@ def calibrate_rig(  # noqa: PLR0917 - typer options
 
             srig = _sim_rig(layout, rig)
             conf = _ensure_sim_rig_config(cfg_path, srig, layout, resolution)
-            box = box or _sim_box_file(layout)
             truth = srig.pose
             placed = render.load_layout_box(layout) or render.default_box()
-            if turn_box:
-                # One face seen from 10 m leaves its tilt (and so the rig's position) undetermined to
-                # ~0.5 deg / 10 cm; two faces at 45 deg pin it. The operator turns the box on its marks.
-                import numpy as np
+            # One face seen from 10 m leaves its tilt (and so the rig's position) loose by ~0.5 deg /
+            # 10 cm; two faces at 45 deg pin it, and nearer is better. The operator sets the box on
+            # marks in front of each rig in turn, an edge toward it; its layout file says where.
+            import numpy as np
 
-                from esther_shared.geometry import Pose, rot_z
-                from esther_sim.render_box import CalibrationBox, write_box_layout
+            from esther_shared.geometry import Pose, rot_z
+            from esther_sim.render_box import CalibrationBox, write_box_layout
 
-                d = srig.pose.t - placed.pose.t
-                yaw = math.atan2(d[1], d[0]) - math.pi / 4
-                placed = CalibrationBox(Pose(rot_z(yaw), np.asarray(placed.pose.t)), placed.box_size_m,
-                                        placed.tag_size_m, placed.tag_gap_m)
-                box = write_box_layout(cfg_path.parent / f"{rig}.box.yaml", placed)
+            spot = np.asarray(placed.pose.t, dtype=float)
+            if box_distance > 0:
+                fwd = srig.pose.R[:, 2].copy()
+                fwd[2] = 0.0
+                fwd /= np.linalg.norm(fwd)
+                spot = np.array([srig.pose.t[0], srig.pose.t[1], 0.0]) + box_distance * fwd
+            d = srig.pose.t - spot
+            yaw = math.atan2(d[1], d[0]) - math.pi / 4
+            placed = CalibrationBox(Pose(rot_z(yaw), spot), placed.box_size_m, placed.tag_size_m, placed.tag_gap_m)
+            box = write_box_layout(cfg_path.parent / f"{rig}.box.yaml", placed)
             renderer = render.StereoRenderer(srig, resolution, seed=seed, scene=render.scene_with_box(placed))
             lefts, rights = [], []
             for k in range(frames):
