@@ -129,7 +129,7 @@ def base_driver(secure_router: str, court_certs: Path, tls_for):
     th.join(15.0)
 
 
-def test_only_ops_can_set_autonomous_mode(base_driver, connect) -> None:
+def test_only_ops_can_set_autonomous_mode(base_driver, connect, secure_router: str, court_certs: Path) -> None:
     ops, strategizer, rig1 = connect("ops"), connect("strategizer"), connect("rig-rig1")
     modes: list[s.ModeState] = []
     ops.subscribe(K.mode, lambda m, _k: modes.append(m))
@@ -160,3 +160,20 @@ def test_only_ops_can_set_autonomous_mode(base_driver, connect) -> None:
     assert modes[-1].mode == s.RobotMode.ESTOP
     ops.publisher(K.estop_release).put(s.EStop(stamp=time.time(), engaged=False, source="ops"))
     assert wait_for(lambda: modes[-1].mode == s.RobotMode.IDLE, 5.0), modes[-1]
+
+    # The operations CLI presents the ops certificate; without it, no router answers.
+    from typer.testing import CliRunner
+
+    from esther_stack.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["mode", "idle", "--connect", secure_router, "--certs", str(court_certs)])
+    assert r.exit_code == 0 and "accepted: mode idle" in r.output, r.output
+    r = runner.invoke(app, ["status", "--connect", secure_router, "--certs", str(court_certs), "--window-s", "1.5",
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    assert out["mode"]["mode"] == "idle"
+    assert [(x["service"], x["alive"]) for x in out["services"]] == [("base_driver", True)]
+    r = runner.invoke(app, ["status", "--connect", secure_router])
+    assert r.exit_code == 2 and "--certs" in r.output, r.output

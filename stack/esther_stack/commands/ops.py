@@ -55,7 +55,9 @@ def open_cli_bus(connect: str | None, certs: Path | None = None, robot: str = "e
     except ValidationError as exc:
         err = exc.errors(include_url=False)[0]
         loc = ".".join(str(x) for x in err.get("loc", ()))
-        raise fail(f"bus settings: {loc}: {err.get('msg', 'invalid')}") from None
+        where = f"{loc}: " if loc else ""
+        raise fail(f"bus settings: {where}{err.get('msg', 'invalid').removeprefix('Value error, ')} "
+                   f"(mTLS as ops: --certs DIR or ${CERTS_ENV})") from None
     where = ", ".join(settings.connect)
     sched = ThreadScheduler(name="cli")
     sched.start()
