@@ -1,6 +1,6 @@
 """Simulated backend of the microcontroller link: the real firmware logic, run in-process.
 
-The firmware (services/base_driver/firmware/esther_fw.py) is loaded from the source tree and
+The firmware (esther_base_driver/firmware/esther_fw.py, package data) is loaded from its file and
 stepped on the node's scheduler at its loop rate. Its three ports are simulated:
 - host port: byte queues to and from this link (the same frames as over the serial cable);
 - ODrive port: a simulated ODrive that parses the firmware's ASCII lines, publishes each pair of
@@ -28,7 +28,9 @@ from esther_shared.clock import Clock
 from esther_shared.keys import Keys
 from esther_shared.scheduler import Scheduler, Timer
 
-FIRMWARE_FILE = Path(__file__).resolve().parents[1] / "firmware" / "esther_fw.py"
+# The firmware ships inside the package (as package data, not a module of the host): the same file
+# is copied to the board, run by the tests and by the simulated microcontroller.
+FIRMWARE_FILE = Path(__file__).resolve().parent / "firmware" / "esther_fw.py"
 
 # Pulse widths of a standard RC transmitter, us (see the README's "RC receiver" table).
 SWITCH_US = {"idle": 1000, "manual": 1500, "autonomous": 2000}
