@@ -101,7 +101,8 @@ class BaseDriverNode(Node):
 
     # --- setup
     def start(self) -> None:
-        st: BaseDriverSettings = self.settings
+        st = self.settings
+        assert isinstance(st, BaseDriverSettings)
         self.st = st
         ctx = self.ctx
         k = ctx.keys

@@ -102,6 +102,7 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
     from esther_base_driver.planner import bang_bang_time
     from esther_base_driver.sim_mcu import SimMcuSettings
     from esther_shared import schemas as s
+    from esther_shared.bus.core import Publisher
     from esther_shared.node import Node, ServiceSettings
     from esther_shared.robot import CHAIR
     from esther_sim.chair import ChairPlant
@@ -116,8 +117,9 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
             k = self.ctx.keys
             self.plant = ChairPlant(None, self.ctx.rng, t=self.ctx.clock.now())
             self.sensors = ChairWithSensors(self.plant, self.ctx.rng, with_lidar=False)
-            self.pubs = {s.EncoderSample: self.ctx.bus.publisher(k.sim_chair_encoders),
-                         s.ImuSample: self.ctx.bus.publisher(k.sim_chair_imu)}
+            self.pubs: dict[type[s.Message], Publisher[Any]] = {
+                s.EncoderSample: self.ctx.bus.publisher(k.sim_chair_encoders),
+                s.ImuSample: self.ctx.bus.publisher(k.sim_chair_imu)}
             self.ctx.bus.subscribe(k.sim_chair_motor, lambda m, _k: self.plant.command_msg(m))
             self.trace: list[tuple[float, float, float, float, bool]] = []
             self.ctx.scheduler.call_every(0.0025, self.tick)
