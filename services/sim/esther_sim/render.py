@@ -720,33 +720,36 @@ class StereoRenderer:
         dc /= np.linalg.norm(dc, axis=2, keepdims=True)
         dirs = dc @ view.pose.R.T  # (h, w, 3) world
         o = view.pose.t
+        changed = np.zeros(lit.shape[:2], dtype=bool)
         for dis in group:
             if dis is None:
                 cov, col, t_hit = self._ball_coverage(view, o, dirs, ball, n_samples=n_samples, depth=depth,
                                                      origin=(x0, y0))
-                self._blend(lit, depth, net, t_hit=t_hit, cov=cov, col_acc=col * illum, opaque=False)
+                changed |= self._blend(lit, depth, net, t_hit=t_hit, cov=cov, col_acc=col * illum, opaque=False)
             else:
                 t_hit, col = self._trace_distractor(dis, t, o, dirs)
-                self._blend(lit, depth, net, t_hit=t_hit, cov=np.isfinite(t_hit).astype(float),
-                            col_acc=col * illum, opaque=True)
-        xs = slice(x0 + e * self.width, x1 + e * self.width)
+                changed |= self._blend(lit, depth, net, t_hit=t_hit, cov=np.isfinite(t_hit).astype(float),
+                                       col_acc=col * illum, opaque=True)
+        if not changed.any():
+            return
+        # Only the pixels something covers are rewritten; the rest keep the frame's static noise.
+        val = lit[changed]
         if noise:
-            # The patch's noise at its own (composited) values, drawn afresh.
-            n = self.rng.standard_normal(lit.shape, dtype=np.float32)
-            out = np.clip(lit, NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN) + n * self._sigma_of(lit.astype(np.float32))
-        else:
-            out = lit
-        frame[y0:y1, xs] = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+            # Noise at the composited values, drawn afresh.
+            n = self.rng.standard_normal(val.shape, dtype=np.float32)
+            val = np.clip(val, NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN) + n * self._sigma_of(val.astype(np.float32))
+        region = frame[y0:y1, x0 + e * self.width:x1 + e * self.width]
+        region[changed] = np.clip(np.rint(val), 0, 255).astype(np.uint8)
 
     @staticmethod
     def _blend(lit: F64, depth: F64, layer: tuple[F64, F64, F64], *, t_hit: F64, cov: F64,
-               col_acc: F64, opaque: bool) -> None:
+               col_acc: F64, opaque: bool) -> NDArray[np.bool_]:
         """Composite a layer with coverage ``cov`` and premultiplied colour ``col_acc`` (for the
         ball) or plain colour (``opaque``) at distance ``t_hit`` into the static patch, in place,
-        on the pixels it covers. ``layer`` is the net's (alpha, distance, lit colour) on the patch."""
+        on the pixels it covers (returned). ``layer`` is the net's (alpha, distance, lit colour) on the patch."""
         m = (cov > 0) & (t_hit < depth) if opaque else cov > 0
         if not m.any():
-            return
+            return m
         alpha, net_depth, net_lit = (a[m] for a in layer)
         c, th, base = cov[m], t_hit[m], lit[m]
         a_eff = np.where((net_depth < th) & (alpha > 0), alpha, 0.0)
@@ -756,6 +759,7 @@ class StereoRenderer:
         lit[m] = base + (1.0 - a_eff)[:, None] * (premult - c[:, None] * bg)
         if opaque:
             depth[m] = th
+        return m
 
     def _ball_coverage(self, view: _EyeView, o: F64, dirs: F64, ball: list[F64], *, n_samples: int,
                        depth: F64, origin: tuple[int, int]) -> tuple[F64, F64, F64]:
