@@ -25,7 +25,9 @@ MAX_FRAME = 64
 FLAG_ENABLE = 0x01
 FLAG_ESTOP = 0x02
 
-_CRC = Calculator(Crc16.IBM_3740.value)  # CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF
+# CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF. Table-driven: the bitwise default cost ~150 us a frame,
+# more than the rest of the 250 Hz control loop.
+_CRC = Calculator(Crc16.IBM_3740.value, optimized=True)
 
 
 class McuMode(enum.IntEnum):
