@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from esther_shared import schemas as s
 from esther_shared import wam
@@ -79,12 +80,13 @@ def test_refusals_carry_their_reason() -> None:
 
 def test_moves_early_toward_the_balls_lateral_position() -> None:
     c = core()
-    ball = s.BallState(stamp=0.2, flight_id=4, position=(7.5, -0.8, 1.4), velocity=(-7.0, 0.0, 3.0), lift=(0, 0, 0),
+    ball = s.BallState(stamp=0.2, flight_id=4, position=(7.5, -0.8, 1.4), velocity=(-5.0, -0.4, 3.0), lift=(0, 0, 0),
                        position_covariance=I3, velocity_covariance=I3, bounced=False, detections=2)
     out = c.on_ball_state(ball, 0.2)
     assert out.goal is not None and out.goal.flight_id == 4
-    # The chair goes where the racket's nominal contact lands on the ball's lateral position.
-    assert out.goal.y == -0.8 - c.nominal_offset[1]
+    # The chair goes where the racket's nominal contact meets the ball's lateral position carried to
+    # the plane: 7.5 m at 5 m/s along x, 0.4 m/s along y -> 0.6 m further right.
+    assert out.goal.y == pytest.approx(-0.8 - 0.6 - c.nominal_offset[1])
     assert any("early move" in m for m, _ in out.events)
     assert c.on_ball_state(ball.model_copy(update={"stamp": 0.21}), 0.21).goal is None  # unchanged
 

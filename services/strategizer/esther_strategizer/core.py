@@ -3,8 +3,9 @@
 No I/O and no clock: every handler takes ``now`` and returns what to publish and what to log.
 
 Per flight:
-1. the first ball states move the chair early toward the ball's lateral position (the running
-   mean of the fusion's estimates until the first confident prediction), as the paper did;
+1. the first ball states move the chair early toward the ball's lateral position at the plane (the
+   running mean of the fusion's estimates carried along their lateral velocity, until the first
+   confident prediction), as the paper did with the detected position;
 2. every fresh, confident prediction that crosses the plane is planned: contact point and time,
    contact joints, chair pose, palm yaw for the aim, the whole joint trajectory from the arm's
    state; a plan that moved by less than a threshold is not re-sent;
@@ -166,7 +167,13 @@ class StrategizerCore:
         self._new_flight(msg.flight_id, out)
         if self.confident_seen or self.base is None:
             return out
-        self.early_ys.append(msg.position[1])
+        # The ball's lateral position carried to the plane along its lateral velocity (a fed ball
+        # comes at the forehand diagonally: its y at the feeder is not its y at the plane).
+        x, y = msg.position[0], msg.position[1]
+        vx, vy = msg.velocity[0], msg.velocity[1]
+        plane = self.flight_chair_x
+        y_plane = y + vy * (plane - x) / vx if vx < -0.5 and x > plane else y
+        self.early_ys.append(y_plane)
         y_ball = float(np.mean(self.early_ys))
         y = y_ball - float(self.nominal_offset[1])
         if self.early_goal_y is None or abs(y - self.early_goal_y) > self.cfg.early_goal_min_change_m:
