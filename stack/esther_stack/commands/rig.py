@@ -676,13 +676,13 @@ def bench_vision(  # noqa: PLR0917 - typer options
                    f"(cpu {r['pairs_per_s_cpu']:.0f}); recall >=10px {r['recall_ge10px']}, "
                    f"centroid rms {r['centroid_rms_px_unblurred']} px unblurred / "
                    f"{r['centroid_rms_px_blurred']} blurred")
-    d = result.get("depth") or {"detections": 0, "err3d_at_8m_p95_m": None, "goal_err3d_at_8m_m": 0.0,
-                                 "png": None, "bins": []}
-    typer.echo(f"depth: {d['detections']} fixes, 3D error at 8 m p95 {d['err3d_at_8m_p95_m']} m "
-               f"(goal <= {d['goal_err3d_at_8m_m']:.2f}); figure {d['png']}")
-    for b in d["bins"]:
-        typer.echo(f"  {b['depth_m']:5.1f} m: n {b['n']:4d}, 3D rms {b['err3d_rms_m']:.3f} m, "
-                   f"p95 {b['err3d_p95_m']:.3f} m, depth bias {b['depth_bias_m']:+.3f} m")
+    d = result.get("depth")
+    if d is not None:
+        typer.echo(f"depth: {d['detections']} fixes, 3D error at 8 m p95 {d['err3d_at_8m_p95_m']} m "
+                   f"(goal <= {d['goal_err3d_at_8m_m']:.2f}); figure {d['png']}")
+        for b in d["bins"]:
+            typer.echo(f"  {b['depth_m']:5.1f} m: n {b['n']:4d}, 3D rms {b['err3d_rms_m']:.3f} m, "
+                       f"p95 {b['err3d_p95_m']:.3f} m, depth bias {b['depth_bias_m']:+.3f} m")
     if "false" in result:
         f = result["false"]
         typer.echo(f"false detections: {f['false_detections']} in {f['minutes']} min at {f['resolution']} "
