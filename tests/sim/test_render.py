@@ -298,3 +298,13 @@ def test_static_views_kept_on_disk(tmp_path, monkeypatch) -> None:
     render.clear_cache()
     c = StereoRenderer(make_rig(), "VGA", scene=scene, noise=False).render(0.0)
     np.testing.assert_array_equal(a, c)
+
+
+def test_still_objects_are_reused_but_look_the_same(clean: StereoRenderer) -> None:
+    cone = OrangeObject((2.0, -1.5))
+    first = clean.render(0.0, distractors=[cone])
+    again = clean.render(0.5, distractors=[cone])  # from the renderer's cache of still things
+    np.testing.assert_array_equal(first, again)
+    assert orange_mask(first).sum() > 0
+    moved = clean.render(0.5, distractors=[OrangeObject((2.2, -1.5))])
+    assert not np.array_equal(first, moved)

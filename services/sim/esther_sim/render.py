@@ -553,6 +553,8 @@ class StereoRenderer:
             self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
             self._noise = []
         self._last_noise: frozenset[tuple[int, bool]] = frozenset()
+        self._still: dict[tuple[int, tuple[Distractor | None, ...], tuple[int, int, int, int]],
+                          tuple[NDArray[np.bool_], F64]] = {}
 
     # -- geometry --------------------------------------------------------------------------
 
@@ -709,6 +711,12 @@ class StereoRenderer:
     def _composite_patch(self, frame: U8, e: int, view: _EyeView, t: float, *, ball: list[F64], n_samples: int,
                          group: list[Distractor | None], box: tuple[int, int, int, int], noise: bool) -> None:
         x0, y0, x1, y1 = box
+        still = all(isinstance(g, OrangeObject) for g in group)
+        key = (e, tuple(group), box)
+        hit = self._still.get(key) if still else None
+        if hit is not None:  # still things look the same every frame: only their noise changes
+            self._write(frame, e, box, hit[0], hit[1], noise=noise)
+            return
         sl = (slice(y0, y1), slice(x0, x1))
         lit = view.lit[sl].astype(np.float64)
         depth = view.depth[sl].astype(np.float64)
@@ -730,15 +738,23 @@ class StereoRenderer:
                 t_hit, col = self._trace_distractor(dis, t, o, dirs)
                 changed |= self._blend(lit, depth, net, t_hit=t_hit, cov=np.isfinite(t_hit).astype(float),
                                        col_acc=col * illum, opaque=True)
+        if still:
+            if len(self._still) > 64:
+                self._still.clear()
+            self._still[key] = (changed, lit[changed])
+        self._write(frame, e, box, changed, lit[changed], noise=noise)
+
+    def _write(self, frame: U8, e: int, box: tuple[int, int, int, int], changed: NDArray[np.bool_], val: F64,
+               *, noise: bool) -> None:
+        """Only the pixels something covers are rewritten; the rest keep the frame's static noise."""
         if not changed.any():
             return
-        # Only the pixels something covers are rewritten; the rest keep the frame's static noise.
-        val = lit[changed]
+        x0, y0, x1, _ = box
         if noise:
             # Noise at the composited values, drawn afresh.
             n = self.rng.standard_normal(val.shape, dtype=np.float32)
             val = np.clip(val, NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN) + n * self._sigma_of(val.astype(np.float32))
-        region = frame[y0:y1, x0 + e * self.width:x1 + e * self.width]
+        region = frame[y0:y0 + changed.shape[0], x0 + e * self.width:x1 + e * self.width]
         region[changed] = np.clip(np.rint(val), 0, 255).astype(np.uint8)
 
     @staticmethod
