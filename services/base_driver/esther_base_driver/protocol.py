@@ -1,18 +1,18 @@
 """The host side of the serial protocol to the chair's microcontroller (see README, "Serial protocol").
 
 Frames: COBS-encoded payload, 0x00 delimiter. Payload = type (u8), sequence number (u16 LE), body,
-CRC-16/CCITT-FALSE (big-endian) over type+seq+body. The host uses the PyPI ``cobs`` and ``crc``
-packages; the firmware has its own implementations, and the tests check that the two agree.
+CRC-16/CCITT-FALSE (big-endian) over type+seq+body. The host uses the PyPI ``cobs`` package and
+the standard library's CRC; the firmware has its own implementations, and the tests check that the two agree.
 """
 
 from __future__ import annotations
 
+import binascii
 import enum
 import struct
 from dataclasses import dataclass
 
 from cobs import cobs
-from crc import Calculator, Crc16
 
 T_WHEEL_CMD = 0x01
 T_STATUS = 0x81
@@ -25,9 +25,7 @@ MAX_FRAME = 64
 FLAG_ENABLE = 0x01
 FLAG_ESTOP = 0x02
 
-# CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF. Table-driven: the bitwise default cost ~150 us a frame,
-# more than the rest of the 250 Hz control loop.
-_CRC = Calculator(Crc16.IBM_3740.value, optimized=True)
+
 
 
 class McuMode(enum.IntEnum):
@@ -53,7 +51,9 @@ def fault_names(bits: int) -> tuple[str, ...]:
 
 
 def crc16(data: bytes) -> int:
-    return int(_CRC.checksum(data))
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF): the standard library's CRC-CCITT in C; the PyPI
+    ``crc`` package's pure-Python loop cost more than the rest of the 250 Hz control loop."""
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def frame(payload: bytes) -> bytes:
