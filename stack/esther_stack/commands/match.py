@@ -61,9 +61,8 @@ def sim(  # noqa: PLR0917 - typer options
     lidar: Annotated[bool, typer.Option(help="simulate the LiDAR and run LiDAR odometry")] = False,
     timeout_s: Annotated[float, typer.Option(help="give up after this long (0: trials x 30 s)")] = 0.0,
 ) -> None:
-    """The simulated match in real time: router, world, six rendering and detecting rigs, fusion,
-    strategizer and both drivers, each its own process over zenoh. Prints a Table I summary and
-    writes a report folder (summary.json, trials.csv, figures, match.rrd)."""
+    """The simulated match in real time: world, six rendering rigs, fusion, strategizer and drivers, each its own
+    process over zenoh; prints Table I and writes a report (summary.json, trials.csv, figures, match.rrd)."""
     from esther_shared import schemas as s
     from esther_shared.bus.settings import BusSettings, RouterSettings
     from esther_shared.bus.zenoh_bus import Router, ZenohBus
