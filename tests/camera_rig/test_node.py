@@ -131,3 +131,82 @@ def test_esther_detect_writes_replayable_jsonl(tmp_path: Path, tools: dict[str, 
     bad.write_text("camera: {type: replay, source: x}\ndetection: {shrink: 7}\n")
     r = CliRunner().invoke(app, ["detect", str(tmp_path / "rec"), "--rig-config", str(bad), "--out", str(out)])
     assert r.exit_code == 2 and "detection.shrink" in r.output
+
+
+def test_device_camera_on_a_capture_thread_drops_stale_frames_and_reopens(
+        tmp_path: Path, tools: dict[str, Any], conf_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A UVC camera (a fake V4L2 device) under the wall-clock scheduler: frames are read on a thread."""
+    import threading
+    import time
+
+    import cv2
+
+    from esther_camera_rig.uvc import UvcZedCamera
+    from esther_shared.bus.memory import MemoryNetwork
+    from esther_shared.clock import WallClock
+    from esther_shared.runtime import Attached
+    from esther_shared.scheduler import ThreadScheduler
+
+    cfg, drawer, _ = recording(tmp_path, tools, conf_path, n=1)
+    frame = np.hstack(drawer.pair([]))
+
+    class Device:
+        """Delivers frames as fast as asked (so some go stale), then fails for good after 40."""
+
+        def __init__(self) -> None:
+            self.reads = 0
+
+        def isOpened(self) -> bool:  # noqa: N802 - OpenCV's name
+            return True
+
+        def set(self, prop: int, value: float) -> bool:
+            return True
+
+        def get(self, prop: int) -> float:
+            return {cv2.CAP_PROP_FRAME_WIDTH: 1344.0, cv2.CAP_PROP_FRAME_HEIGHT: 376.0}.get(prop, 0.0)
+
+        def read(self) -> tuple[bool, Any]:
+            self.reads += 1
+            time.sleep(0.002)
+            return (True, frame) if self.reads <= 40 else (False, None)
+
+        def release(self) -> None:
+            pass
+
+    devices: list[Device] = []
+
+    def factory(dev: int | str) -> Device:
+        devices.append(Device())
+        return devices[-1]
+
+    clock = WallClock()
+    monkeypatch.setattr(node_mod, "make_camera",
+                        lambda s, c, base_dir=None: UvcZedCamera(0, "VGA", 30, clock=c, capture_factory=factory))
+    settings = load_settings(CameraRigSettings, cfg).model_copy(update={"reopen_initial_s": 0.05})
+    sched = ThreadScheduler(clock)
+    bus = MemoryNetwork().bus("rig", sched, clock)
+    attached = Attached(CameraRigNode, settings, bus, sched, clock)
+    sched.start()
+    started, done = threading.Event(), threading.Event()
+
+    def start() -> None:
+        attached.start()
+        started.set()
+
+    def stop() -> None:
+        attached.stop()
+        done.set()
+
+    sched.post(start)
+    assert started.wait(5.0)
+    deadline = time.monotonic() + 10.0
+    node = attached.node
+    assert isinstance(node, CameraRigNode)
+    while time.monotonic() < deadline and len(devices) < 2:
+        time.sleep(0.05)
+    sched.post(stop)
+    assert done.wait(5.0)
+    sched.stop()
+    assert len(devices) >= 2 and node.reopens >= 1  # stopped delivering -> closed and opened again
+    assert node.frames > 0 and node.frames + node.dropped <= sum(d.reads for d in devices)
+    assert "stopped delivering" in node.last_error

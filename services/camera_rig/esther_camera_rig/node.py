@@ -18,7 +18,14 @@ from typing import Any, ClassVar
 import numpy as np
 
 from esther_camera_rig.backends import make_camera
-from esther_camera_rig.camera import CameraError, EndOfStreamError, StereoCamera, StereoFrame
+from esther_camera_rig.camera import (
+    CameraDisconnectedError,
+    CameraError,
+    CameraNotConnectedError,
+    EndOfStreamError,
+    StereoCamera,
+    StereoFrame,
+)
 from esther_camera_rig.config import load_extrinsics
 from esther_camera_rig.detect import FrameResult, StereoDetector
 from esther_camera_rig.settings import CameraRigSettings
@@ -198,10 +205,13 @@ class CameraRigNode(Node):
         while cam is not None and not stop.is_set():
             try:
                 frame = cam.grab()
-            except CameraError as exc:
+            except (CameraDisconnectedError, EndOfStreamError, CameraNotConnectedError) as exc:
                 if not stop.is_set():
                     self.ctx.scheduler.post(lambda exc=exc: self._on_capture_error(exc))
                 return
+            except CameraError as exc:  # one bad read: the backend decides when it is a disconnect
+                self.last_error = f"camera: {exc}"[:500]
+                continue
             self._last_frame_wall = time.monotonic()
             with self._slot_lock:
                 if self._slot is not None:
