@@ -30,6 +30,25 @@ def test_calibrate_rig_then_noise_on_the_simulated_court(tmp_path: Path) -> None
     assert ext.reprojection_error_px is not None and ext.reprojection_error_px < 0.5 and ext.created
     data = yaml.safe_load(cfg.read_text())
     assert data["extrinsics_file"].endswith("rig3.extrinsics.yaml") and data["camera"]["type"] == "sim"
+
+    # The same box, as a recording on disk, through the path a real rig takes (--source, --box).
+    import cv2
+
+    from esther_sim.render_box import load_box_layout as load_sim_box
+
+    srig = next(x for x in render.load_rigs("court") if x.id == "rig3")
+    box_file = tmp_path / "rigs" / "rig3.box.yaml"
+    renderer = render.StereoRenderer(srig, "FHD", seed=9, scene=render.scene_with_box(load_sim_box(box_file)))
+    rec = tmp_path / "boxrec"
+    rec.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(rec / f"{10 + k / 30:.6f}.png"), renderer.render(10 + k / 30))
+    out = tmp_path / "from_recording.yaml"
+    r = CliRunner().invoke(app, ["calibrate", "rig", "--rig", "rig3", "--rig-config", str(cfg), "--source", str(rec),
+                                 "--box", str(box_file), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    pose = load_extrinsics(out).pose()
+    assert np.linalg.norm(pose.t - truth.t) < 0.05
     r = CliRunner().invoke(app, ["calibrate", "noise", "--rig", "rig3", "--sim", "--rig-config", str(cfg),
                                  "--resolution", "HD"])
     assert r.exit_code == 0, r.output
