@@ -398,8 +398,8 @@ def ballistic_flight(p0: Any, v0: Any, t0: float) -> Any:
     return at
 
 
-def _flights(rig: Any, rng: Any, n: int, t_first: float) -> list[tuple[float, float, Any]]:
-    """Ball flights across the rig's view, 2.5-9 m away (balls of ~8-28 px at FHD): (t0, t1, ball_at)."""
+def _flights(rig: Any, rng: Any, n: int, t_first: float, near_m: float = 2.5) -> list[tuple[float, float, Any]]:
+    """Ball flights across the rig's view, near_m-9 m away: (t0, t1, ball_at)."""
     import numpy as np
 
     from esther_shared.court import GRAVITY_MPS2
@@ -413,7 +413,7 @@ def _flights(rig: Any, rng: Any, n: int, t_first: float) -> list[tuple[float, fl
     out = []
     t = t_first
     for _ in range(n):
-        a, b = point(rng.uniform(2.5, 9.0)), point(rng.uniform(2.5, 9.0))
+        a, b = point(rng.uniform(near_m, 9.0)), point(rng.uniform(near_m, 9.0))
         T = rng.uniform(0.5, 1.0)
         v0 = (b - a - 0.5 * np.array([0.0, 0.0, -GRAVITY_MPS2]) * T * T) / T
         out.append((t, t + T, ballistic_flight(a, v0, t)))
@@ -476,7 +476,9 @@ def _sequence_run(srig: Any, resolution: str, workdir: Path, n_flights: int, exp
     renderer = render.StereoRenderer(srig, resolution, seed=seed)
     rng = np.random.default_rng(seed)
     warm = 1.0
-    flights = _flights(srig, rng, n_flights, warm)
+    # Start near enough that some balls are 16 px across at this resolution (FHD: 4.4 m, VGA: 1.5 m).
+    near = min(2.5, det.rect.f * 2 * 0.0335 / 16.0)
+    flights = _flights(srig, rng, n_flights, warm, near)
     ball_at = _combined(flights)
     fps = 30.0
     n = int((flights[-1][1] + 0.2) * fps)
