@@ -157,7 +157,7 @@ def _kabsch(src: F64, dst: F64) -> Pose:
 def _pose_from_pnp(rvec: Any, tvec: Any) -> Pose:
     """Camera pose in the frame of the PnP's object points (PnP gives object -> camera)."""
     R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=float))
-    return Pose(R, np.asarray(tvec, dtype=float).reshape(3)).inverse()
+    return Pose(np.asarray(R, dtype=float), np.asarray(tvec, dtype=float).reshape(3)).inverse()
 
 
 def _mean_rotation(Rs: list[F64]) -> F64:

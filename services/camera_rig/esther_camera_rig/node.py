@@ -9,6 +9,7 @@ extrinsics file leaves the node up, reporting the file and field in its health, 
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections import deque
@@ -207,7 +208,7 @@ class CameraRigNode(Node):
                 frame = cam.grab()
             except (CameraDisconnectedError, EndOfStreamError, CameraNotConnectedError) as exc:
                 if not stop.is_set():
-                    self.ctx.scheduler.post(lambda exc=exc: self._on_capture_error(exc))
+                    self.ctx.scheduler.post(functools.partial(self._on_capture_error, exc))
                 return
             except CameraError as exc:  # one bad read: the backend decides when it is a disconnect
                 self.last_error = f"camera: {exc}"[:500]
