@@ -102,3 +102,32 @@ def test_world_node_in_the_harness_is_deterministic() -> None:
     b, _ = run(5)
     assert a == b
     assert [e.kind for e in ev_a].count(s.TrialEventKind.OUTCOME) == 2
+
+
+def test_a_racket_in_the_balls_path_returns_it() -> None:
+    from esther_sim.contact import RacketFace
+    from esther_sim.feeder import plane_truth
+
+    class Wall(World):
+        """A racket held still where the fed ball will cross the hitting plane."""
+
+        def racket_face(self) -> RacketFace:
+            if self.launch is None:
+                return RacketFace.make((0.0, 5.0, 1.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+            pt = plane_truth(self.launch, self.scenario)
+            assert pt is not None
+            return RacketFace.make((0.0, pt.y, pt.z), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+
+    w = Wall(load_scenario("court-8m"), np.random.default_rng(2),
+             WorldConfig(trials=1, first_launch_s=0.2, with_lidar=False))
+    msgs: list[s.Message] = []
+    t = 0.0
+    while w.phase != Phase.DONE and t < 15.0:
+        t = round(t + 0.005, 9)
+        msgs.extend(m for _, m in w.advance(t).messages)
+    events = [m for m in msgs if isinstance(m, s.TrialEvent)]
+    contact = [e for e in events if e.kind == s.TrialEventKind.CONTACT]
+    assert len(contact) == 1 and abs(contact[0].position[0]) < 0.05
+    assert contact[0].velocity[0] > 1.0  # sent back toward the net
+    outcome = events[-1]
+    assert outcome.kind == s.TrialEventKind.OUTCOME and outcome.outcome != s.TrialOutcome.MISS

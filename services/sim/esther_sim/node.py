@@ -17,8 +17,9 @@ from esther_sim.world import ModelRigsConfig, Phase, World, WorldConfig
 class WorldSettings(ServiceSettings):
     scenario: str = Field(default="court-8m", description="scenario name (court-8m, ...) or a YAML file path")
     trials: int = Field(default=15, ge=0, description="balls to feed (0: for ever); the paper ran 15")
-    # 500 Hz: the WAM controller's rate; the ball, chair and contact are exact inside each tick.
-    tick_rate_hz: float = Field(default=500.0, gt=10.0, le=5000.0)
+    # Every output keeps its own rate and true time inside a tick (ball events, sensor samples, arm
+    # feedback at 500 Hz), so 200 Hz is enough; the racket's path is interpolated across a tick for contact.
+    tick_rate_hz: float = Field(default=200.0, gt=10.0, le=5000.0)
     first_launch_s: float = Field(default=5.0, ge=0.0, description="time for every service to come up")
     gap_s: float = Field(default=4.0, ge=0.5, description="from an outcome to the next launch")
     truth_rate_hz: float = Field(default=250.0, gt=0.0, le=2000.0, description="rigs interpolate the ball from it")
@@ -55,7 +56,7 @@ class WorldNode(Node):
             for rig in self.world.model_rigs.ids:
                 self.pubs[f"detection/{rig}"] = self.ctx.bus.publisher(k.detection(rig))  # type: ignore[arg-type]
         self.ctx.bus.subscribe(k.sim_chair_motor, lambda m, key: self.world.on_chair_motor(m))
-        self.ctx.bus.subscribe(k.sim_arm_setpoint, lambda m, key: self.world.on_arm_setpoint(m))
+        self.ctx.bus.subscribe(k.sim_arm_setpoint, lambda m, key: self.world.on_arm_setpoint(m, self.ctx.clock.now()))
         self.ctx.bus.subscribe(k.mode, lambda m, key: self.world.on_mode(m, self.ctx.clock.now()))
         self.ctx.scheduler.call_every(1.0 / st.tick_rate_hz, self.tick)
 

@@ -113,8 +113,8 @@ class Outputs:
 
 
 def _v3(a: object) -> tuple[float, float, float]:
-    x = np.asarray(a, dtype=float).reshape(3)
-    return (float(x[0]), float(x[1]), float(x[2]))
+    x0, x1, x2 = (a.tolist() if isinstance(a, np.ndarray) else a)  # type: ignore[misc]
+    return (float(x0), float(x1), float(x2))
 
 
 class World:
@@ -164,7 +164,10 @@ class World:
             self.next_launch_t = max(self.next_launch_t, now + self.config.first_launch_s)
         self.feeding = autonomous
 
-    def on_arm_setpoint(self, msg: s.ArmSetpoint) -> None:
+    def on_arm_setpoint(self, msg: s.ArmSetpoint, now: float | None = None) -> None:
+        """A new reference for the joint controllers; the arm first moves on the old one until ``now``."""
+        if now is not None and now > self.arm.t:
+            self._arm_to(now)
         self.arm.set_reference(msg.stamp, msg.q, msg.qd, msg.qdd)
 
     # ------------------------------------------------------------------ the racket
@@ -195,14 +198,24 @@ class World:
     def _arm_settled(self) -> bool:
         """At rest on a still reference: nothing to integrate (the PD's tail is below 1 um)."""
         a = self.arm
-        if a.ref_stamp is not None and (np.any(a.ref_qd) or np.any(a.ref_qdd)):
+        if a.ref_stamp is not None and (a.ref_qd.any() or a.ref_qdd.any()):
             return False
-        return bool(np.all(np.abs(a.qd) < 1e-7) and np.all(np.abs(a.q - a.ref_q) < 1e-6)
-                    and np.all(np.abs(a.acc) < 1e-6))
+        return bool(np.abs(a.qd).max() < 1e-7 and np.abs(a.q - a.ref_q).max() < 1e-6 and np.abs(a.acc).max() < 1e-6)
+
+    def _arm_to(self, t: float) -> None:
+        if self._arm_settled():
+            self.arm.t = max(self.arm.t, t)
+        else:
+            self.arm.advance_to(t)
 
     # ------------------------------------------------------------------ time
     def advance(self, t: float) -> Outputs:
-        """Move the world to ``t``; return what its sensors and referee published meanwhile."""
+        """Move the world to ``t``; return what its sensors and referee published meanwhile.
+
+        Every output has its own true time inside (previous t, t]: sensors, arm feedback (the arm is
+        stepped to each sample) and ball truth (dense output) do not depend on the tick rate; the
+        chair and arm pose in a truth sample are those of the tick.
+        """
         out = Outputs()
         if t <= self.t:
             return out
@@ -212,10 +225,14 @@ class World:
             name = {"EncoderSample": "sim_chair_encoders", "ImuSample": "sim_chair_imu",
                     "LidarScan": "sim_lidar"}[type(m).__name__]
             out.add(name, m)
-        if self._arm_settled():
-            self.arm.t = t
-        else:
-            self.arm.advance_to(t)
+        period = 1.0 / self.config.arm_feedback_rate_hz
+        while self._arm_next <= t:
+            tf = self._arm_next
+            self._arm_to(tf)
+            out.add("sim_arm_feedback", s.ArmFeedback.model_construct(
+                stamp=tf, q=_joints(self.arm.q), qd=_joints(self.arm.qd)))
+            self._arm_next = tf + period
+        self._arm_to(t)
         face = self.racket_face()
         if self.phase == Phase.WAITING and self.feeding and t >= self.next_launch_t:
             self._launch(self.next_launch_t, out)
@@ -226,11 +243,8 @@ class World:
             self._ball(t_prev, t, face, out)
         self._face_prev = face
         self.t = t
-        while self._arm_next <= t:
-            out.add("sim_arm_feedback", s.ArmFeedback(stamp=t, q=_joints(self.arm.q), qd=_joints(self.arm.qd)))
-            self._arm_next += 1.0 / self.config.arm_feedback_rate_hz
         while self._truth_next <= t:
-            out.add("sim_truth", self.truth(t, face))
+            out.add("sim_truth", self.truth(self._truth_next, face))
             self._truth_next += 1.0 / self.config.truth_rate_hz
         return out
 
@@ -254,6 +268,14 @@ class World:
         # Racket contact inside the step, by continuous collision detection against the moving face.
         if (not self._contacted and self._face_prev is not None and flight.in_play and t > t_from):
             b0 = flight.state(t_from)
+            c0 = self._face_prev.centre
+            gap = math.dist(b0.position, (float(c0[0]), float(c0[1]), float(c0[2])))
+            # Broad phase: a ball metres from the racket cannot reach it in one tick (< 0.3 m at 30 m/s).
+            reach = 0.5 + (abs(b0.velocity[0]) + abs(b0.velocity[1]) + abs(b0.velocity[2]) + 15.0) * (t - t_from)
+            if gap > reach:
+                self._events(flight.advance(t), out)
+                self._judge(t, out)
+                return
 
             def ball_at(tau: float) -> tuple[np.ndarray, np.ndarray]:
                 b = flight.state(tau)
@@ -271,6 +293,11 @@ class World:
                     velocity=_v3(c.velocity_out), spin=_v3(c.spin_out), chair_moved_m=self._freeze_moved(),
                     detail=f"acor {c.acor:.2f} at ({c.along_m:+.3f}, {c.across_m:+.3f}) m"))
         self._events(flight.advance(t), out)
+        self._judge(t, out)
+
+    def _judge(self, t: float, out: Outputs) -> None:
+        launch = self.launch
+        assert launch is not None
         if not self.referee.decided and t - launch.t > self.config.trial_timeout_s:
             self.referee.record(t, self._moved())  # closes the trial: a miss, or a short return
         if self.referee.decided:
@@ -314,18 +341,20 @@ class World:
                 out.add("trial_events", msg)
 
     def truth(self, t: float, face: RacketFace) -> s.SimTruth:
+        """Ground truth at ``t`` (the ball exact; chair and arm as at the current tick). Built without
+        re-validation: every value comes from the plants, which keep their state finite."""
         st = self.chair.state
-        if self.flight is not None:
+        if self.flight is not None and t >= self.flight.t_start:
             b = self.flight.state(t)
             in_play, pos, vel, spin = b.in_play, b.position, b.velocity, b.spin
         else:
             in_play, pos, vel, spin = False, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
-        return s.SimTruth(stamp=t, ball_in_play=in_play, ball_position=_v3(pos), ball_velocity=_v3(vel),
-                          ball_spin=_v3(spin), base_x=st.x, base_y=st.y, base_yaw=st.yaw, base_v=st.v,
-                          base_omega=st.omega, arm_q=_joints(self.arm.q), racket_centre=_v3(face.centre),
-                          racket_normal=_v3(face.normal))
+        return s.SimTruth.model_construct(
+            stamp=t, ball_in_play=in_play, ball_position=_v3(pos), ball_velocity=_v3(vel), ball_spin=_v3(spin),
+            base_x=st.x, base_y=st.y, base_yaw=st.yaw, base_v=st.v, base_omega=st.omega,
+            arm_q=_joints(self.arm.q), racket_centre=_v3(face.centre), racket_normal=_v3(face.normal))
 
 
 def _joints(q: np.ndarray) -> tuple[float, float, float, float, float, float, float]:
-    a = [float(v) for v in q]
+    a = q.tolist()
     return (a[0], a[1], a[2], a[3], a[4], a[5], a[6])
