@@ -62,7 +62,8 @@ def test_static_orange_object_is_background(conf_path: Path, drawer: Any) -> Non
 
 
 def test_covariance_is_rotated_from_the_camera_and_depth_dominates(conf_path: Path, drawer: Any) -> None:
-    det = make(conf_path, drawer, noise=NoiseModel(lateral=(1e-6, 0.0, 1e-6), depth=(1e-3, 0.0, 1e-4)))
+    det = make(conf_path, drawer, noise=NoiseModel(lateral=(1e-6, 0.0, 1e-6), depth=(1e-3, 0.0, 1e-4),
+                                                   reference_focal_px=None))
     fix = None
     for i in range(12):
         res = step(det, drawer, [path(i / 30.0)] if i > 2 else [], i / 30.0)
@@ -74,6 +75,9 @@ def test_covariance_is_rotated_from_the_camera_and_depth_dominates(conf_path: Pa
     assert w[2] > 50 * w[1]
     D = fix.depth
     assert w[2] == pytest.approx(1e-3 * D * D + 1e-4, rel=1e-6)
+    # Coefficients fitted at twice this focal length: errors in pixels are the same, so 4x the variance.
+    scaled = NoiseModel(lateral=(1e-6, 0.0, 1e-6), depth=(1e-3, 0.0, 1e-4), reference_focal_px=2 * det.rect.f)
+    assert scaled.variances(D, det.rect.f)[2] == pytest.approx(4 * (1e-3 * D * D + 1e-4))
 
 
 def test_epipolar_check_rejects_mismatched_rows(conf_path: Path, drawer: Any) -> None:

@@ -71,14 +71,21 @@ class NoiseModel(BaseModel):
     # Floors keep a fitted quadratic from going to zero or negative inside its range.
     min_sigma_lateral_m: float = Field(default=0.002, gt=0.0)
     min_sigma_depth_m: float = Field(default=0.01, gt=0.0)
+    # The rectified focal length (px) the coefficients were fitted at (FHD: 1058). Errors are a
+    # matter of pixels: at another resolution the variances scale by (this / f)^2, so the FHD fit
+    # serves a VGA rig (f ~370) with ~8x the variance.
+    reference_focal_px: float | None = Field(default=1058.0, gt=0.0)
 
     @staticmethod
     def _eval(c: Coeffs, D: float, floor: float) -> float:
         return max(c[0] * D * D + c[1] * D + c[2], floor * floor)
 
-    def variances(self, D: float) -> tuple[float, float, float]:
-        lat = self._eval(self.lateral, D, self.min_sigma_lateral_m)
-        return lat, lat, self._eval(self.depth, D, self.min_sigma_depth_m)
+    def variances(self, D: float, focal_px: float | None = None) -> tuple[float, float, float]:
+        k = 1.0
+        if focal_px is not None and self.reference_focal_px is not None:
+            k = (self.reference_focal_px / focal_px) ** 2
+        lat = self._eval(self.lateral, D, self.min_sigma_lateral_m) * k
+        return lat, lat, self._eval(self.depth, D, self.min_sigma_depth_m) * k
 
 
 class CourtVolume(BaseModel):

@@ -284,7 +284,7 @@ class StereoDetector:
             else:
                 p_rect, Z = tri
                 p_world = self.rect_pose.apply(p_rect)
-                var = self.noise.variances(Z)
+                var = self.noise.variances(Z, self.rect.f)
                 cov = self.rect_pose.R @ np.diag(var) @ self.rect_pose.R.T
                 cov = 0.5 * (cov + cov.T)
                 # Both eyes' tracks follow the pair whatever the verdict: a rejected ball is still there.

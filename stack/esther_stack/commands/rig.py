@@ -307,6 +307,7 @@ def calibrate_noise(  # noqa: PLR0917 - typer options
     noise = dict(data.get("noise") or {})
     noise["lateral"] = [float(f"{v:.6g}") for v in fitted.lateral]
     noise["depth"] = [float(f"{v:.6g}") for v in fitted.depth]
+    noise["reference_focal_px"] = round(detector.rect.f, 2)
     data["noise"] = noise
     _write_yaml(cfg_path, data)
     typer.echo(f"{fitted.samples} detections on the rail, depth {cam_t[:, 2].min():.2f}-{cam_t[:, 2].max():.2f} m")
