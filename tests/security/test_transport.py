@@ -63,3 +63,12 @@ def test_zenoh_configs_carry_mtls_and_the_acl(court_certs: Path, tls_for) -> Non
     assert router["access_control"]["default_permission"] == "deny"
     assert {s["id"] for s in router["access_control"]["subjects"]} == {"rig-a", "fusion", "strategizer", "base_driver",
                                                                        "arm_driver", "ops"}
+
+
+def test_the_security_benchmark_runs_and_writes_its_figures(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    r = runner.invoke(app, ["bench", "security", "--n", "100", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    figures = json.loads(out.read_text())
+    assert figures["tcp_delivered"] > 0.9 and figures["mtls_acl_delivered"] > 0.9
+    assert figures["mtls_acl_p50_ms"] > 0 and figures["mtls_acl_connect_ms"] > 0

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from esther_stack.cli import fail
+from esther_stack.cli import bench_app, fail
 
 certs_app = typer.Typer(help="Certificates for mTLS on the bus: a court's CA and one per identity.",
                         no_args_is_help=True)
@@ -160,6 +161,10 @@ def init(  # noqa: PLR0917 - typer options
     typer.echo(f"CA: {out / 'ca.pem'} (its key {out / 'ca.key'} stays on this machine)")
     for ident, (cert, key) in made.items():
         typer.echo(f"{ident:>12}: {cert} {key.name}")
+    typer.echo("next: copy ca.pem and one identity's .pem/.key to each machine (never ca.key); a service's "
+               "bus: {connect: [tls/HOST:7447], tls: {ca, cert, key}, require_tls: true}; the router's: "
+               "{listen: [tls/0.0.0.0:7447], tls: {...}, acl: {rigs: [...]}, require_tls: true} "
+               "(esther router --config FILE); operators: esther status --certs DIR")
 
 
 def _register() -> None:
@@ -169,3 +174,89 @@ def _register() -> None:
 
 
 _register()
+
+
+def _latency(endpoint: str, pub_tls: Any, sub_tls: Any, n: int) -> dict[str, float]:
+    """Put-to-callback latency of 1 kB detections between two client sessions through the router."""
+    import statistics
+    import threading
+    import time
+
+    from esther_shared.bus.settings import BusSettings
+    from esther_shared.bus.zenoh_bus import ZenohBus
+    from esther_shared.keys import Keys
+    from esther_shared.scheduler import ThreadScheduler
+
+    keys = Keys()
+    sched = ThreadScheduler(name="bench")
+    sched.start()
+    t0 = time.perf_counter()
+    sub = ZenohBus(BusSettings(connect=[endpoint], tls=sub_tls), sched)
+    pub = ZenohBus(BusSettings(connect=[endpoint], tls=pub_tls), sched)
+    connect_ms = (time.perf_counter() - t0) / 2 * 1e3
+    got: dict[int, float] = {}
+    done = threading.Event()
+
+    def on(key: str, payload: bytes) -> None:
+        got[int(payload[:8])] = time.perf_counter()
+        if len(got) >= n:
+            done.set()
+
+    sub.subscribe_raw(keys.detection("rig1").key, on)
+    time.sleep(0.5)
+    key = keys.detection("rig1").key
+    sent: dict[int, float] = {}
+    pad = b"x" * 1016
+    for i in range(n):
+        sent[i] = time.perf_counter()
+        pub.publish_raw(key, b"%08d" % i + pad)
+        time.sleep(0.001)
+    done.wait(10.0)
+    lat = sorted((got[i] - sent[i]) * 1e3 for i in got if i in sent)
+    pub.close()
+    sub.close()
+    sched.stop()
+    if not lat:
+        raise RuntimeError(f"nothing arrived through {endpoint}")
+    return {"connect_ms": connect_ms, "delivered": len(lat) / n, "p50_ms": statistics.median(lat),
+            "p99_ms": lat[min(len(lat) - 1, int(0.99 * len(lat)))]}
+
+
+@bench_app.command("security")
+def bench_security(
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the figures here")] = None,
+    n: Annotated[int, typer.Option(min=100, help="messages per case (1 kB at ~1 kHz)")] = 2000,
+) -> None:
+    """What mTLS and the router's access control cost: connect time and latency, tcp vs tls+ACL."""
+    import tempfile
+
+    from esther_shared.bus.settings import AclSettings, RouterSettings, TlsSettings
+    from esther_shared.bus.zenoh_bus import Router
+
+    def free_port() -> int:
+        import socket
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            return int(sock.getsockname()[1])
+
+    result: dict[str, Any] = {"benchmark": "security", "conditions": f"in-process router on 127.0.0.1, two client "
+                              f"sessions in this process, {n} x 1 kB puts at ~1 kHz, rig-rig1 -> fusion"}
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        create_court_certs(d, ["rig1"])
+
+        def tls(ident: str) -> TlsSettings:
+            return TlsSettings(ca=d / "ca.pem", cert=d / f"{ident}.pem", key=d / f"{ident}.key")
+
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        with Router(RouterSettings(listen=[ep])):
+            result.update({f"tcp_{k}": v for k, v in _latency(ep, None, None, n).items()})
+        ep = f"tls/127.0.0.1:{free_port()}"
+        with Router(RouterSettings(listen=[ep], tls=tls("router"), acl=AclSettings(rigs=["rig1"]))):
+            result.update({f"mtls_acl_{k}": v for k, v in _latency(ep, tls("rig-rig1"), tls("fusion"), n).items()})
+    for k, v in result.items():
+        typer.echo(f"{k:>24}: {v:.3f}" if isinstance(v, float) else f"{k:>24}: {v}")
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(result, indent=2))
