@@ -151,6 +151,9 @@ def _allowed(keys: Keys, g: Grants) -> list[tuple[str, list[str], list[str], lis
         rules.append(("query-receive", ["reply"], ["egress"], g.query))
     if g.tokens:
         rules.append(("token", ["liveliness_token"], ["ingress"], g.tokens))
+        # A container's health check asks for its own token with its own identity.
+        rules.append(("token-check", ["liveliness_query"], ["ingress"], g.tokens))
+        rules.append(("token-check-reply", ["liveliness_token", "reply"], ["egress"], g.tokens))
     if g.watch_alive:
         rules.append(("alive-watch", ["declare_liveliness_subscriber", "liveliness_query"], ["ingress"],
                       g.watch_alive))

@@ -177,3 +177,15 @@ def test_only_ops_can_set_autonomous_mode(base_driver, connect, secure_router: s
     assert [(x["service"], x["alive"]) for x in out["services"]] == [("base_driver", True)]
     r = runner.invoke(app, ["status", "--connect", secure_router])
     assert r.exit_code == 2 and "--certs" in r.output, r.output
+
+
+def test_an_identity_sees_its_own_liveliness_only_ops_sees_all(connect) -> None:
+    rig1, rig2, ops = connect("rig-rig1"), connect("rig-rig2"), connect("ops")
+    tokens = [rig1.declare_alive(K.alive("camera_rig", "rig1")), rig2.declare_alive(K.alive("camera_rig", "rig2")),
+              rig2.declare_alive(K.alive("camera_rig", "rig3"))]  # a token as another rig: refused at the router
+    both = [K.alive("camera_rig", "rig1"), K.alive("camera_rig", "rig2")]
+    assert wait_for(lambda: ops.alive_now(K.all_alive) == both, 10.0), ops.alive_now(K.all_alive)
+    assert rig1.alive_now(K.alive("camera_rig", "rig1")) == [K.alive("camera_rig", "rig1")]  # a health check
+    assert rig1.alive_now(K.alive("camera_rig", "rig2")) == []
+    assert K.alive("camera_rig", "rig2") not in rig1.alive_now(K.all_alive)  # its own token it knows locally
+    assert len(tokens) == 3
