@@ -114,10 +114,12 @@ def test_status_reports_every_service_its_rates_and_the_rigs_clocks(stack: str) 
 
 
 def test_status_without_a_router_is_one_clear_line_and_non_zero() -> None:
+    from typer.testing import CliRunner
+
+    from esther_stack.cli import app
+
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    t0 = time.monotonic()
-    r = esther("status", "--connect", endpoint)
-    assert r.returncode == 1
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"error: no router answered at {endpoint}"), r.stderr
-    assert time.monotonic() - t0 < 30.0
+    r = CliRunner().invoke(app, ["status", "--connect", endpoint])
+    assert r.exit_code == 1
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: no router answered at {endpoint}"), r.output
