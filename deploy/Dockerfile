@@ -30,6 +30,6 @@ ENV PATH=/opt/esther/bin:$PATH \
 USER 10001:10001
 WORKDIR /home/esther
 # Healthy while the service's liveliness token is on the bus (the router holds one too).
-HEALTHCHECK --interval=5s --timeout=5s --start-period=30s --retries=3 \
-  CMD ["sh", "-c", "exec python -m esther_shared.probe alive \"$ESTHER_SERVICE/$ESTHER_INSTANCE\" --connect \"$ESTHER_CONNECT\" --timeout-s 3"]
+HEALTHCHECK --interval=10s --timeout=20s --start-period=60s --retries=5 \
+  CMD ["sh", "-c", "exec python -m esther_shared.probe alive \"$ESTHER_SERVICE/$ESTHER_INSTANCE\" --connect \"$ESTHER_CONNECT\" --timeout-s 8"]
 CMD ["python", "-m", "esther_shared.probe", "router", "--listen", "tcp/0.0.0.0:7447"]
