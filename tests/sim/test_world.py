@@ -131,3 +131,19 @@ def test_a_racket_in_the_balls_path_returns_it() -> None:
     assert contact[0].velocity[0] > 1.0  # sent back toward the net
     outcome = events[-1]
     assert outcome.kind == s.TrialEventKind.OUTCOME and outcome.outcome != s.TrialOutcome.MISS
+
+
+def test_model_rigs_on_the_court_clock() -> None:
+    """Noise-model rigs start at the world's own time (a wall clock is ~1.8e9 s, not 0)."""
+    from esther_sim.world import ModelRigsConfig
+
+    t0 = 1.797e9
+    w = World(load_scenario("court-8m"), np.random.default_rng(4),
+              WorldConfig(trials=1, first_launch_s=0.2, with_lidar=False, model_rigs=ModelRigsConfig()), t0=t0)
+    dets: list[s.BallDetection] = []
+    t = t0
+    while w.phase != Phase.DONE and t < t0 + 10.0:
+        t += 0.005
+        dets.extend(m for _, m in w.advance(t).messages if isinstance(m, s.BallDetection))
+    assert len({d.rig_id for d in dets}) >= 4 and len(dets) > 100
+    assert all(abs(d.stamp - t0) < 20.0 for d in dets)

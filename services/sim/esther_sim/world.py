@@ -68,7 +68,7 @@ class ModelRigsConfig:
 class ModelRigs:
     """Six simulated rigs measuring the true ball at their own frame times (random phases)."""
 
-    def __init__(self, cfg: ModelRigsConfig, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: ModelRigsConfig, rng: np.random.Generator, t0: float = 0.0) -> None:
         from esther_sim.measure import NoiseSettings, RigGeometry, RigMeasurer
         from esther_sim.render import load_rigs
 
@@ -81,7 +81,7 @@ class ModelRigs:
             geo = RigGeometry(r.id, r.pose, focal_px=cam.fx, baseline_m=r.baseline_m, width_px=cam.size[0],
                               height_px=cam.size[1])
             self.rigs.append(RigMeasurer(geo, np.random.default_rng(rng.integers(2**63)), noise))
-            self.next_t.append(float(rng.uniform(0.0, self.period_s)))
+            self.next_t.append(t0 + float(rng.uniform(0.0, self.period_s)))  # each rig's own frame phase
 
     @property
     def ids(self) -> list[str]:
@@ -148,7 +148,7 @@ class World:
         self._moved_frozen: float | None = None
         self.contacts = 0
         self.records: list[TrialRecord] = []
-        self.model_rigs = (ModelRigs(cfg.model_rigs, np.random.default_rng(rng.integers(2**63)))
+        self.model_rigs = (ModelRigs(cfg.model_rigs, np.random.default_rng(rng.integers(2**63)), t0)
                            if cfg.model_rigs is not None else None)
 
     # ------------------------------------------------------------------ inputs
