@@ -1,7 +1,7 @@
 # The whole simulated match in containers: a router, the world and every service, one container
 # per rig. Build the image first (see deploy/README.md):
 #   ./dev wheelhouse && docker build -f deploy/Dockerfile -t esther:local \
-#     --build-arg PACKAGES="esther-stack esther-sim esther-camera-rig esther-fusion esther-strategizer esther-base-driver esther-arm-driver" .
+#     --build-arg PACKAGES="esther-sim esther-camera-rig esther-fusion esther-strategizer esther-base-driver esther-arm-driver" .
 #   docker compose -f deploy/sim/compose.yaml up -d
 # Settings: deploy/sim/config/*.yaml (written by `esther deploy sim-configs`).
 # Only host networking exists on the CI machine's Docker engine (ENVIRONMENT.md); every service is a
@@ -34,7 +34,7 @@ services:
       ESTHER_SERVICE: sim
       ESTHER_INSTANCE: "0"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "sim", "--config", "/config/sim.yaml"]
+    command: ["python", "-m", "esther_sim", "--config", "/config/sim.yaml"]
 
   rig1:
     <<: *service
@@ -42,7 +42,7 @@ services:
       ESTHER_SERVICE: camera_rig
       ESTHER_INSTANCE: "rig1"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "camera_rig", "--config", "/config/rig1.yaml"]
+    command: ["python", "-m", "esther_camera_rig", "--config", "/config/rig1.yaml"]
 
   rig2:
     <<: *service
@@ -50,7 +50,7 @@ services:
       ESTHER_SERVICE: camera_rig
       ESTHER_INSTANCE: "rig2"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "camera_rig", "--config", "/config/rig2.yaml"]
+    command: ["python", "-m", "esther_camera_rig", "--config", "/config/rig2.yaml"]
 
   rig3:
     <<: *service
@@ -58,7 +58,7 @@ services:
       ESTHER_SERVICE: camera_rig
       ESTHER_INSTANCE: "rig3"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "camera_rig", "--config", "/config/rig3.yaml"]
+    command: ["python", "-m", "esther_camera_rig", "--config", "/config/rig3.yaml"]
 
   rig4:
     <<: *service
@@ -66,7 +66,7 @@ services:
       ESTHER_SERVICE: camera_rig
       ESTHER_INSTANCE: "rig4"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "camera_rig", "--config", "/config/rig4.yaml"]
+    command: ["python", "-m", "esther_camera_rig", "--config", "/config/rig4.yaml"]
 
   rig5:
     <<: *service
@@ -74,7 +74,7 @@ services:
       ESTHER_SERVICE: camera_rig
       ESTHER_INSTANCE: "rig5"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "camera_rig", "--config", "/config/rig5.yaml"]
+    command: ["python", "-m", "esther_camera_rig", "--config", "/config/rig5.yaml"]
 
   rig6:
     <<: *service
@@ -82,7 +82,7 @@ services:
       ESTHER_SERVICE: camera_rig
       ESTHER_INSTANCE: "rig6"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "camera_rig", "--config", "/config/rig6.yaml"]
+    command: ["python", "-m", "esther_camera_rig", "--config", "/config/rig6.yaml"]
 
   fusion:
     <<: *service
@@ -90,7 +90,7 @@ services:
       ESTHER_SERVICE: fusion
       ESTHER_INSTANCE: "0"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "fusion", "--config", "/config/fusion.yaml"]
+    command: ["python", "-m", "esther_fusion", "--config", "/config/fusion.yaml"]
 
   strategizer:
     <<: *service
@@ -98,7 +98,7 @@ services:
       ESTHER_SERVICE: strategizer
       ESTHER_INSTANCE: "0"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "strategizer", "--config", "/config/strategizer.yaml"]
+    command: ["python", "-m", "esther_strategizer", "--config", "/config/strategizer.yaml"]
 
   base_driver:
     <<: *service
@@ -106,7 +106,7 @@ services:
       ESTHER_SERVICE: base_driver
       ESTHER_INSTANCE: "0"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "base_driver", "--config", "/config/base_driver.yaml"]
+    command: ["python", "-m", "esther_base_driver", "--config", "/config/base_driver.yaml"]
 
   arm_driver:
     <<: *service
@@ -114,4 +114,4 @@ services:
       ESTHER_SERVICE: arm_driver
       ESTHER_INSTANCE: "0"
       ESTHER_CONNECT: tcp/127.0.0.1:7447
-    command: ["esther", "service", "arm_driver", "--config", "/config/arm_driver.yaml"]
+    command: ["python", "-m", "esther_arm_driver", "--config", "/config/arm_driver.yaml"]
