@@ -25,8 +25,10 @@ from esther_sim.feeder import Feeder, Launch, Scenario, flight_for, plane_truth
 from esther_sim.referee import Referee, TrialRecord, trial_event
 from esther_sim.sensors import ChairWithSensors, load_map
 
-# The arm's posture before the first stroke: the FEG's start (REFERENCE.md, code) at mid height.
-Q_READY = (-1.115, 0.35, math.pi / 2, 0.9, -0.9, 0.0, 0.0)
+# The arm's posture before the first stroke: where the strategizer's ready pose is (the FEG's start
+# for a contact at the nominal 1.36 m; shoulder yaw -pi/2 so that the elbow's swing adds to the base
+# yaw's). Starting there spares a 1.4 s move when autonomous mode begins.
+Q_READY = (-1.244313, 1.247835, -math.pi / 2, 0.9, -0.9, 0.0, 1.241948)
 
 
 class Phase(enum.StrEnum):
