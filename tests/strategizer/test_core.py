@@ -123,3 +123,25 @@ def test_chair_travel_time() -> None:
     # Moving away, or too fast to stop: longer than from rest.
     assert chair_travel_time(0.5, 1.42, 1.60, 2.0, -1.0) > chair_travel_time(0.5, 1.42, 1.60, 2.0)
     assert chair_travel_time(0.2, 1.42, 1.60, 2.0, 2.0) > 2.0 / 1.60
+
+
+def test_an_unchanged_goal_is_resent_so_it_never_goes_stale() -> None:
+    """The base driver stops on a goal older than 300 ms: the strategizer keeps its goal fresh until
+    goal_hold_s after the goal's arrival time, then lets it lapse."""
+    c = core()
+    ball = s.BallState(stamp=0.2, flight_id=4, position=(7.5, -0.8, 1.4), velocity=(-5.0, -0.4, 3.0), lift=(0, 0, 0),
+                       position_covariance=I3, velocity_covariance=I3, bounced=False, detections=2)
+    first = c.on_ball_state(ball, 0.2).goal
+    assert first is not None
+    sent = []
+    t = 0.2
+    while t < first.arrive_by + 2.0:
+        t = round(t + 0.01, 6)
+        g = c.tick(t).goal
+        if g is not None:
+            sent.append(g)
+    stamps = [g.stamp for g in sent]
+    assert all((g.x, g.y, g.arrive_by) == (first.x, first.y, first.arrive_by) for g in sent)
+    gaps = np.diff([first.stamp, *stamps])
+    assert max(gaps) <= c.cfg.goal_refresh_s + 0.011  # never stale at the base driver's 300 ms
+    assert stamps[-1] <= first.arrive_by + c.cfg.goal_hold_s + 1e-9  # then it lapses: the chair stops

@@ -47,6 +47,10 @@ class CoreConfig:
     chair_margin_s: float = 0.1
     ready_delay_s: float = 0.3
     ready_tolerance_rad: float = 0.02
+    # The base driver stops the chair when its goal is older than its timeout (300 ms): the current goal
+    # is re-sent this often until well after its arrival time, so that an unchanged goal is not stale.
+    goal_refresh_s: float = 0.1
+    goal_hold_s: float = 1.0
 
 
 Event = tuple[str, dict[str, Any]]
@@ -247,6 +251,10 @@ class StrategizerCore:
                 a.triggered = True
                 out.plan = self._plan_msg(now, a, s.PlanStatus.TRIGGERED, "swing started")
                 out.log("stroke triggered", plan_id=a.plan_id, t_contact=round(a.contact.t_contact, 4))
+        g = self.last_goal
+        if (out.goal is None and g is not None and now - g.stamp >= self.cfg.goal_refresh_s
+                and now <= g.arrive_by + self.cfg.goal_hold_s):
+            out.goal = self.last_goal = g.model_copy(update={"stamp": now})
         self._maybe_ready(now, out)
         return out
 
