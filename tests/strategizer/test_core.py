@@ -35,7 +35,8 @@ def test_acts_only_in_autonomous_mode_on_fresh_confident_predictions() -> None:
     idle = core(s.RobotMode.MANUAL)
     assert idle.on_prediction(pred(1.0), 1.0).command is None
     c = core()
-    assert c.on_prediction(pred(1.0, confident=False), 1.0).command is None
+    # neither confident nor certain enough for the swing (see the plannable test below)
+    assert c.on_prediction(pred(1.0, confident=False).model_copy(update={"t_cross_std": 0.3}), 1.0).command is None
     stale = c.on_prediction(pred(0.5), 1.0)
     assert stale.command is None and any("stale" in m for m, _ in stale.events)
     out = c.on_prediction(pred(1.0), 1.0)
@@ -145,3 +146,17 @@ def test_an_unchanged_goal_is_resent_so_it_never_goes_stale() -> None:
     gaps = np.diff([first.stamp, *stamps])
     assert max(gaps) <= c.cfg.goal_refresh_s + 0.011  # never stale at the base driver's 300 ms
     assert stamps[-1] <= first.arrive_by + c.cfg.goal_hold_s + 1e-9  # then it lapses: the chair stops
+
+
+def test_plans_on_predictions_certain_enough_for_the_swing_before_they_are_confident() -> None:
+    """The swing starts ~0.6 s before contact, often before the bounce: a prediction within
+    plan_max_point_std_m / plan_max_time_std_s is planned on, a vaguer one is not."""
+    c = core()
+    good = pred(0.0, t_cross=2.0, confident=False).model_copy(
+        update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.1**2, 0.0), (0.0, 0.0, 0.1**2)), "t_cross_std": 0.03})
+    vague_t = good.model_copy(update={"t_cross_std": 0.2})
+    vague_p = good.model_copy(update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.4**2, 0.0), (0.0, 0.0, 0.1**2))})
+    assert c.plannable(good) and not c.plannable(vague_t) and not c.plannable(vague_p)
+    assert c.on_prediction(vague_t, 0.0).plan is None
+    out = c.on_prediction(good, 0.0)
+    assert out.plan is not None and out.plan.status == s.PlanStatus.PLANNED

@@ -51,6 +51,10 @@ class CoreConfig:
     # is re-sent this often until well after its arrival time, so that an unchanged goal is not stale.
     goal_refresh_s: float = 0.1
     goal_hold_s: float = 1.0
+    # The stroke must start ~0.6 s before contact, often before the bounce, when the fusion's own
+    # `confident` (a few cm) cannot hold yet: plan on predictions within these, refine as they improve.
+    plan_max_point_std_m: float = 0.25
+    plan_max_time_std_s: float = 0.06
 
 
 Event = tuple[str, dict[str, Any]]
@@ -191,7 +195,7 @@ class StrategizerCore:
         out = Outputs()
         if not self._usable(msg.stamp, now, out, "prediction"):
             return out
-        if not msg.crosses or not msg.confident:
+        if not msg.crosses or not self.plannable(msg):
             return out
         self._new_flight(msg.flight_id, out)
         if self.base is None:
@@ -231,6 +235,13 @@ class StrategizerCore:
                 return out
         self._plan_stroke(now, msg, c, out)
         return out
+
+    def plannable(self, msg: s.BallPrediction) -> bool:
+        """Confident, or certain enough for the stroke's deadline (see plan_max_*)."""
+        if msg.confident:
+            return True
+        std = math.sqrt(max(msg.covariance[1][1], msg.covariance[2][2]))
+        return std <= self.cfg.plan_max_point_std_m and msg.t_cross_std <= self.cfg.plan_max_time_std_s
 
     def tick(self, now: float) -> Outputs:
         """Periodic: hit plane, FROZEN/TRIGGERED transitions, return to the ready pose."""

@@ -70,6 +70,10 @@ class StrategizerSettings(ServiceSettings):
     chair_speed_mps: float = Field(default=2.0, gt=0.0)
     # The chair should have settled this long before contact.
     chair_margin_ms: float = Field(default=100.0, ge=0.0)
+    # Plan on predictions this certain even before the fusion calls them confident: the swing starts
+    # ~0.6 s before contact, often before the bounce, when a few centimetres cannot be had yet.
+    plan_max_point_std_m: float = Field(default=0.25, gt=0.0, le=1.0)
+    plan_max_time_std_ms: float = Field(default=60.0, gt=0.0, le=500.0)
     # After a swing the arm returns to the ready pose after this pause (the follow-through settles).
     ready_delay_ms: float = Field(default=300.0, ge=0.0)
     # Frozen/triggered transitions and the hit plane are checked at this rate.
@@ -92,7 +96,8 @@ class StrategizerSettings(ServiceSettings):
             replan_min_change_m=self.replan_min_change_mm / 1e3, replan_min_change_s=self.replan_min_change_ms / 1e3,
             chair_accel_mps2=self.chair_accel_mps2, chair_decel_mps2=self.chair_decel_mps2,
             chair_speed_mps=self.chair_speed_mps, chair_margin_s=self.chair_margin_ms / 1e3,
-            ready_delay_s=self.ready_delay_ms / 1e3,
+            ready_delay_s=self.ready_delay_ms / 1e3, plan_max_point_std_m=self.plan_max_point_std_m,
+            plan_max_time_std_s=self.plan_max_time_std_ms / 1e3,
         )
 
 
