@@ -265,6 +265,7 @@ def plot_figures(log: TrialLog, summary: dict[str, Any], folder: Path, reach: An
             ax.text(i, 2, f"n={r['trials']}", ha="center")
         ax.set_xlabel("chair travel (m)")
         ax.set_ylabel("success (%)")
+        ax.set_ylim(0.0, 105.0)  # a fixed scale: also readable when every trial failed
         fig.tight_layout()
         fig.savefig(folder / "success_by_chair_move.png", dpi=120)
         plt.close(fig)
