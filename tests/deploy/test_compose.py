@@ -92,11 +92,15 @@ def test_simulated_match_in_containers() -> None:
                 return False
 
             assert wait_for(operator, 400.0, every_s=2.0), f"{len(outcomes)} trials ended"
-        ps = _run(*compose, "ps", "--format", "json", env=env).stdout
-        rows = [json.loads(line) for line in ps.splitlines() if line.strip()] if not ps.lstrip().startswith("[") \
-            else json.loads(ps)
-        health = {r["Service"]: r.get("Health", "") for r in rows}
-        assert len(health) == 12 and all(h == "healthy" for h in health.values()), health
+        def health() -> dict[str, str]:
+            ps = _run(*compose, "ps", "--format", "json", env=env).stdout
+            rows = [json.loads(line) for line in ps.splitlines() if line.strip()] \
+                if not ps.lstrip().startswith("[") else json.loads(ps)
+            return {r["Service"]: r.get("Health", "") for r in rows}
+
+        # Health checks run every 10 s: give every container a few rounds to report.
+        assert wait_for(lambda: len(h := health()) == 12 and set(h.values()) == {"healthy"}, 90.0, every_s=5.0), (
+            {k: v for k, v in health().items() if v != "healthy"})
     finally:
         subprocess.run([*compose, "down", "--timeout", "10"], env=env, capture_output=True, check=False, cwd=ROOT)
 
