@@ -60,3 +60,14 @@ def wait_for(pred: Callable[[], bool], timeout_s: float = 10.0, every_s: float =
             return True
         time.sleep(every_s)
     return pred()
+
+
+def stop_processes(procs: list[subprocess.Popen[bytes]] | list[subprocess.Popen[str]], grace_s: float = 15.0) -> None:
+    """SIGTERM every process, then wait; kill whichever does not exit in ``grace_s``."""
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from factories import examples
-from zenoh_helpers import client, free_port, router, wait_for
+from zenoh_helpers import client, free_port, router, stop_processes, wait_for
 
 from esther_shared import schemas as s
 from esther_shared.keys import Keys
@@ -48,13 +48,7 @@ def stack() -> Iterator[str]:
             assert up, "the services never came up"
             yield endpoint
         finally:
-            for p in procs:
-                p.terminate()
-            for p in procs:
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_processes(procs)
 
 
 @contextlib.contextmanager

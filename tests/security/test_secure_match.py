@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from zenoh_helpers import free_port, wait_for
+from zenoh_helpers import free_port, stop_processes, wait_for
 
 from esther_shared import schemas as s
 from esther_shared.bus.settings import AclSettings, BusSettings, RouterSettings
@@ -74,10 +74,4 @@ def test_a_simulated_match_runs_through_the_secure_router(court_certs: Path, tls
         finally:
             ops.close()
             sched.stop()
-            for p in procs:
-                p.terminate()
-            for p in procs:
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_processes(procs)
