@@ -256,6 +256,20 @@ def _hermite_root(y0: float, d0: float, y1: float, d1: float, h: float) -> float
     return 0.5 * (lo + hi)
 
 
+def to_ground(x: F64, m: BallModel, max_s: float, h: float = 0.005) -> tuple[float, F64] | None:
+    """Time and state (just before the impact) at which the mean flight from ``x`` lands, within ``max_s``."""
+    t = 0.0
+    gz = m.ground_z
+    while t < max_s:
+        x1, _ = midpoint(x, h, m, with_jacobian=False)
+        if x1[2] - gz < 0.0 and x1[5] < 0.0 and x[2] - gz >= 0.0:
+            tau = _hermite_root(x[2] - gz, x[5], x1[2] - gz, x1[5], h)
+            xa, _ = midpoint(x, tau, m, with_jacobian=False)
+            return t + tau, xa
+        x, t = x1, t + h
+    return None
+
+
 @dataclass
 class StepResult:
     x: F64

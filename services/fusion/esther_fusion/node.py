@@ -80,6 +80,7 @@ class FusionNode(Node):
         self.fusion = Fusion(
             settings.model.ball_model(), settings.model.noise_model(), settings.track.tracker_config(),
             settings.limits(), rollout_step_s=settings.trajectory_step_s, horizon_s=settings.horizon_s,
+            bounce_learning=settings.bounce_learning.config(),
         )
         self.plane_x = settings.plane_x_m
         self.rig_mismatch = 0
@@ -125,6 +126,7 @@ class FusionNode(Node):
         c, k = self.fusion.counts, self.fusion.state.counters
         summary = (f"fused {k.fused} gated {k.gated} invalid {c.invalid} dup {c.duplicate} old {c.too_old} "
                    f"late {c.late} rig_mismatch {self.rig_mismatch} future {self.future} "
-                   f"flights {self.fusion.state.flights} lost {k.tracks_lost} contacts {k.contacts}")
+                   f"flights {self.fusion.state.flights} lost {k.tracks_lost} contacts {k.contacts}"
+                   + (f"; {self.fusion.learner.short()}" if self.fusion.learner is not None else ""))
         return h.model_copy(update={"summary": summary[:200], "dropped": self.rejected_total(),
                                     "last_error": (h.last_error or self.fusion.last_error)[:500]})

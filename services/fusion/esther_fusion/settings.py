@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from esther_fusion.bounce_learn import BounceLearnConfig
 from esther_fusion.dynamics import BallModel
 from esther_fusion.ekf import NoiseModel
 from esther_fusion.tracker import CHI2_3_999, Limits, TrackerConfig
@@ -12,6 +13,7 @@ from esther_shared.node import ServiceSettings
 _D = BallModel()
 _N = NoiseModel()
 _T = TrackerConfig()
+_B = BounceLearnConfig()
 
 
 class ModelSettings(BaseModel):
@@ -86,6 +88,27 @@ class TrackSettings(BaseModel):
         )
 
 
+class BounceLearnSettings(BaseModel):
+    """The court's bounce learned from tracked bounces (bounce_learn.py says why and how)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = _B.enabled
+    # ~0.1 s of six rigs after the bounce: the outgoing velocity to a few cm/s.
+    after_detections: int = Field(default=_B.after_detections, ge=3, le=200)
+    # The configured model.* bounce values count as this many bounces.
+    prior_weight: float = Field(default=_B.prior_weight, gt=0.0, le=1000.0)
+    # Spread a court never goes below (ball to ball, patch to patch): restitution, friction, grip share.
+    min_std: tuple[float, float, float] = _B.min_std
+    velocity_std_mps: float = Field(default=_B.velocity_std_mps, gt=0.0, le=5.0)
+    outlier_sigma: float = Field(default=_B.outlier_sigma, gt=0.0)
+
+    def config(self) -> BounceLearnConfig:
+        return BounceLearnConfig(enabled=self.enabled, after_detections=self.after_detections,
+                                 prior_weight=self.prior_weight, min_std=self.min_std,
+                                 velocity_std_mps=self.velocity_std_mps, outlier_sigma=self.outlier_sigma)
+
+
 class FusionSettings(ServiceSettings):
     # The paper's 100 Hz: the strategizer replans at this rate until a few ms before contact.
     output_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
@@ -99,6 +122,7 @@ class FusionSettings(ServiceSettings):
     horizon_s: float = Field(default=4.0, gt=0.0, le=20.0)
     model: ModelSettings = Field(default_factory=ModelSettings)
     track: TrackSettings = Field(default_factory=TrackSettings)
+    bounce_learning: BounceLearnSettings = Field(default_factory=BounceLearnSettings)
     limits_x_m: tuple[float, float] = Limits().x_range_m
     limits_y_m: tuple[float, float] = Limits().y_range_m
     limits_z_m: tuple[float, float] = Limits().z_range_m

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from esther_fusion.bounce_learn import BounceLearnConfig, BounceLearner
 from esther_fusion.dynamics import F64, N_STATE, BallModel
 from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, inv3, predict, rollout, update
 
@@ -95,10 +96,14 @@ class Track:
     bounced: bool
     last_fused: float
     rejects_in_row: int = 0
+    # The last estimate before the flight's first bounce (time, mean) and the fixes fused after it:
+    # what the bounce learner measures the bounce from.
+    pre_bounce: tuple[float, F64] | None = None
+    after_bounce: int = 0
 
     def copy(self) -> Track:
         return Track(Gaussian(self.g.x.copy(), self.g.P.copy()), self.t, self.flight_id, self.detections,
-                     self.bounced, self.last_fused, self.rejects_in_row)
+                     self.bounced, self.last_fused, self.rejects_in_row, self.pre_bounce, self.after_bounce)
 
 
 @dataclass
@@ -245,8 +250,11 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
         c.tracks_lost += 1
         state.pending.clear()
     if tr is not None:
+        before = (tr.t, tr.g.x)
         g, bounces = predict(tr.g, fix.stamp - tr.t, model, noise)
         tr.g, tr.t = g, max(tr.t, fix.stamp)
+        if bounces > 0 and not tr.bounced:
+            tr.pre_bounce = before
         tr.bounced = tr.bounced or bounces > 0
         v = g.x[3:6]
         clock = (cfg.rig_clock_std_s**2) * np.outer(v, v)
@@ -269,6 +277,7 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
                 _learn_bias(state, fix, g, clock, cfg)
             tr.g = res.g
             tr.detections += 1
+            tr.after_bounce += 1 if tr.bounced else 0
             tr.last_fused = fix.stamp
             tr.rejects_in_row = 0
             c.fused += 1
@@ -355,10 +364,14 @@ class Fusion:
 
     def __init__(self, model: BallModel | None = None, noise: NoiseModel | None = None,
                  cfg: TrackerConfig | None = None, limits: Limits | None = None, *,
-                 rollout_step_s: float = 0.1, horizon_s: float = 4.0) -> None:
+                 rollout_step_s: float = 0.1, horizon_s: float = 4.0,
+                 bounce_learning: BounceLearnConfig | None = None) -> None:
         self.rollout_step_s = rollout_step_s
         self.horizon_s = horizon_s
         self.model = model or BallModel()
+        learn = bounce_learning or BounceLearnConfig()
+        self.learner = BounceLearner(learn, self.model) if learn.enabled else None
+        self._learned: set[int] = set()
         self.noise = noise or NoiseModel()
         self.cfg = cfg or TrackerConfig()
         self.limits = limits or Limits()
@@ -406,7 +419,20 @@ class Fusion:
                 process(self.state, e.fix, self.model, self.noise, self.cfg)
                 self.counts.replayed += 1
         self._prune()
+        self._learn_bounce()
         return True
+
+    def _learn_bounce(self) -> None:
+        """Measure the current flight's first bounce once enough fixes followed it (bounce_learn.py)."""
+        tr = self.state.track
+        lr = self.learner
+        if (lr is None or tr is None or tr.pre_bounce is None or tr.flight_id in self._learned
+                or tr.after_bounce < lr.cfg.after_detections):
+            return
+        self._learned.add(tr.flight_id)
+        t_pre, x_pre = tr.pre_bounce
+        if lr.observe(t_pre, x_pre, tr.t, tr.g.x):
+            self.model = lr.model()
 
     def _with_rig_floor(self, fix: Fix) -> Fix:
         """The fix's covariance plus its rig's calibration uncertainty (isotropic: aim unknown)."""

@@ -1,0 +1,179 @@
+"""Learning the court's bounce from the bounces the fusion itself tracks.
+
+A court's bounce (restitution, friction, grip) is not known in advance to the precision the
+stroke needs: a friction off by 0.06 moves the ball's speed after the bounce by ~0.6 m/s, i.e.
+~60 ms at the hitting plane, and the stroke must start ~0.6 s before contact, usually before the
+bounce. So the fusion measures every bounce it tracks and refines its bounce model from them.
+
+Measuring one bounce: the flight's last estimate before the bounce is carried forward (the
+estimator's own flight model) to the ground, the estimate after ``after_detections`` fixes past
+the bounce is carried back to the same instant, and the parameters ``(e, mu, k)`` that best map
+the first onto the second (velocities) are found by Gauss-Newton on the impulse model of
+:mod:`esther_fusion.dynamics`, with the current belief as a weak prior. Only a parameter the
+bounce is sensitive to is counted (a gripping bounce says nothing of the sliding friction).
+
+Belief: per parameter, the configured value and standard deviation count as ``prior_weight``
+bounces; each measurement adds one. The mean is the weighted mean; the standard deviation is the
+weighted spread (measurement noise included, so it stays honest) times the uncertainty of the mean,
+never below ``min_std``. A measurement more than ``outlier_sigma`` from the belief is counted and
+ignored (a racket touch or a net cord near the bounce).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from esther_fusion.dynamics import F64, BallModel, bounce_map, midpoint, to_ground
+
+PARAMS = ("restitution", "friction", "grip_share")
+_BOUNDS = ((0.3, 0.98), (0.0, 1.5), (0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class BounceLearnConfig:
+    enabled: bool = True
+    # Fixes after the bounce before it is measured: 12 (~0.1 s of six rigs) pin the velocity to a few cm/s.
+    after_detections: int = 12
+    # The configured model counts as this many bounces: it steers the first few, not the next hundred.
+    prior_weight: float = 1.0
+    # Floors: the ball-to-ball spread a court never goes below (new vs worn balls, the court's patches).
+    min_std: tuple[float, float, float] = (0.008, 0.015, 0.02)
+    # Velocity noise of a measured bounce, m/s: the weight of the data against the prior in one fit.
+    velocity_std_mps: float = 0.08
+    # A parameter counts when it moves the outgoing velocity by at least this much per unit, m/s.
+    min_sensitivity_mps: float = 0.5
+    outlier_sigma: float = 4.0
+    max_gap_s: float = 0.5  # from the last fix before the bounce to the bounce
+
+
+@dataclass
+class ParamBelief:
+    prior: float
+    prior_std: float
+    n: int = 0
+    total: float = 0.0
+    total_sq: float = 0.0
+
+    def mean(self, w0: float) -> float:
+        return (w0 * self.prior + self.total) / (w0 + self.n)
+
+    def std(self, w0: float, floor: float) -> float:
+        m = self.mean(w0)
+        # weighted second moment about the mean: prior spread plus the measurements' own
+        ss = w0 * (self.prior_std**2 + (self.prior - m) ** 2) + self.total_sq - 2.0 * m * self.total + self.n * m * m
+        var = max(ss, 0.0) / (w0 + self.n)
+        return max(math.sqrt(var * (1.0 + 1.0 / (w0 + self.n))), floor)
+
+    def add(self, v: float) -> None:
+        self.n += 1
+        self.total += v
+        self.total_sq += v * v
+
+
+@dataclass
+class BounceLearner:
+    """The belief over the court's bounce parameters, and the model that carries it."""
+
+    cfg: BounceLearnConfig
+    base: BallModel
+    beliefs: list[ParamBelief] = field(default_factory=list)
+    measured: int = 0
+    rejected: int = 0
+    last: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.beliefs:
+            b = self.base
+            self.beliefs = [ParamBelief(b.restitution, b.restitution_std), ParamBelief(b.friction, b.friction_std),
+                            ParamBelief(b.grip_share, b.grip_share_std)]
+
+    def means(self) -> F64:
+        return np.array([p.mean(self.cfg.prior_weight) for p in self.beliefs])
+
+    def stds(self) -> F64:
+        return np.array([p.std(self.cfg.prior_weight, f) for p, f in zip(self.beliefs, self.cfg.min_std, strict=True)])
+
+    def model(self) -> BallModel:
+        """The estimator's model with the current belief."""
+        (e, mu, k), (se, smu, sk) = self.means(), self.stds()
+        return replace(self.base, restitution=float(e), restitution_std=float(se), friction=float(mu),
+                       friction_std=float(smu), grip_share=float(k), grip_share_std=float(sk))
+
+    def observe(self, t_pre: float, x_pre: F64, t_post: float, x_post: F64) -> bool:
+        """One bounce, from the estimate before it and the estimate after it. True if it was counted."""
+        b = self.base
+        got = measure_bounce((t_pre, x_pre), (t_post, x_post), self.model(), self.cfg,
+                             prior_std=(b.restitution_std, b.friction_std, b.grip_share_std))
+        if got is None:
+            self.rejected += 1
+            return False
+        p, informative = got
+        mean, std = self.means(), self.stds()
+        z = np.abs(p - mean) / std
+        if np.any(informative & (z > self.cfg.outlier_sigma)) and self.measured >= 3:
+            self.rejected += 1
+            return False
+        for i in np.nonzero(informative)[0]:
+            self.beliefs[i].add(float(p[i]))
+        self.measured += 1
+        self.last = (float(p[0]), float(p[1]), float(p[2]))
+        return True
+
+    def short(self) -> str:
+        """For the health summary (200 characters in all)."""
+        (e, mu, k), (se, smu, sk) = self.means(), self.stds()
+        return f"bounce e{e:.3f}/{se:.3f} mu{mu:.3f}/{smu:.3f} k{k:.2f}/{sk:.2f} n{self.measured}-{self.rejected}"
+
+    def summary(self) -> str:
+        (e, mu, k), (se, smu, sk) = self.means(), self.stds()
+        return (f"bounce e {e:.3f}+-{se:.3f} mu {mu:.3f}+-{smu:.3f} grip {k:.3f}+-{sk:.3f} "
+                f"from {self.measured} bounces ({self.rejected} rejected)")
+
+
+def measure_bounce(pre: tuple[float, F64], post: tuple[float, F64], model: BallModel,
+                   cfg: BounceLearnConfig, *, prior_std: tuple[float, float, float] | None = None,
+                   ) -> tuple[F64, np.ndarray] | None:
+    """The bounce parameters that map the flight before onto the flight after, and which are informative.
+
+    ``model`` gives the starting point (its bounce parameters) and the flight model; ``prior_std`` (the
+    configured, broad one: not the learned belief, which would pull every measurement toward itself)
+    regularises, weakly, the parameters the bounce barely sees. ``pre`` and ``post``: (time, mean).
+    """
+    (t_pre, x_pre), (t_post, x_post) = pre, post
+    got = to_ground(x_pre, model, max_s=cfg.max_gap_s)
+    if got is None:
+        return None
+    tau, x_minus = got
+    t_b = t_pre + tau
+    back = t_post - t_b
+    if back <= 0.0:
+        return None
+    n = max(1, math.ceil(back / 0.005))
+    x = np.asarray(x_post, dtype=float)
+    for _ in range(n):
+        x, _ = midpoint(x, -back / n, model, with_jacobian=False)
+    v_plus = x[3:6]
+    p0 = np.array([model.restitution, model.friction, model.grip_share])
+    s0 = np.array(prior_std if prior_std is not None else
+                  (model.restitution_std, model.friction_std, model.grip_share_std))
+    # Ten times the configured spread: enough to pin a parameter the bounce does not see (its column
+    # of Gp is zero), too weak to pull a measured one toward the prior (~1% of the difference).
+    L = 1.0 / np.maximum(10.0 * s0, 1e-3) ** 2
+    W = 1.0 / cfg.velocity_std_mps**2
+    p = p0.copy()
+    Gp = np.zeros((3, 3))
+    for _ in range(4):
+        y, _, Gfull = bounce_map(x_minus, model, p)
+        Gp = Gfull[3:6]
+        r = v_plus - y[3:6]
+        dp = np.linalg.solve(W * (Gp.T @ Gp) + np.diag(L), W * (Gp.T @ r) - L * (p - p0))
+        p = np.array([min(max(float(v), lo), hi) for v, (lo, hi) in zip(p + dp, _BOUNDS, strict=True)])
+        if float(np.max(np.abs(dp))) < 1e-5:
+            break
+    if not np.all(np.isfinite(p)):
+        return None
+    informative = np.linalg.norm(Gp, axis=0) >= cfg.min_sensitivity_mps
+    return p, informative
