@@ -36,7 +36,7 @@ def test_acts_only_in_autonomous_mode_on_fresh_confident_predictions() -> None:
     assert idle.on_prediction(pred(1.0), 1.0).command is None
     c = core()
     # neither confident nor certain enough for the swing (see the plannable test below)
-    assert c.on_prediction(pred(1.0, confident=False).model_copy(update={"t_cross_std": 0.3}), 1.0).command is None
+    assert c.on_prediction(pred(1.0, confident=False).model_copy(update={"t_cross_std": 0.5}), 1.0).command is None
     stale = c.on_prediction(pred(0.5), 1.0)
     assert stale.command is None and any("stale" in m for m, _ in stale.events)
     out = c.on_prediction(pred(1.0), 1.0)
@@ -154,8 +154,8 @@ def test_plans_on_predictions_certain_enough_for_the_swing_before_they_are_confi
     c = core()
     good = pred(0.0, t_cross=2.0, confident=False).model_copy(
         update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.1**2, 0.0), (0.0, 0.0, 0.1**2)), "t_cross_std": 0.03})
-    vague_t = good.model_copy(update={"t_cross_std": 0.2})
-    vague_p = good.model_copy(update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.4**2, 0.0), (0.0, 0.0, 0.1**2))})
+    vague_t = good.model_copy(update={"t_cross_std": 0.4})
+    vague_p = good.model_copy(update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.8**2, 0.0), (0.0, 0.0, 0.1**2))})
     assert c.plannable(good) and not c.plannable(vague_t) and not c.plannable(vague_p)
     assert c.on_prediction(vague_t, 0.0).plan is None
     out = c.on_prediction(good, 0.0)

@@ -53,8 +53,8 @@ class CoreConfig:
     goal_hold_s: float = 1.0
     # The stroke must start ~0.6 s before contact, often before the bounce, when the fusion's own
     # `confident` (a few cm) cannot hold yet: plan on predictions within these, refine as they improve.
-    plan_max_point_std_m: float = 0.25
-    plan_max_time_std_s: float = 0.06
+    plan_max_point_std_m: float = 0.6
+    plan_max_time_std_s: float = 0.3
 
 
 Event = tuple[str, dict[str, Any]]

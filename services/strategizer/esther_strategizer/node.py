@@ -71,9 +71,12 @@ class StrategizerSettings(ServiceSettings):
     # The chair should have settled this long before contact.
     chair_margin_ms: float = Field(default=100.0, ge=0.0)
     # Plan on predictions this certain even before the fusion calls them confident: the swing starts
-    # ~0.6 s before contact, often before the bounce, when a few centimetres cannot be had yet.
-    plan_max_point_std_m: float = Field(default=0.25, gt=0.0, le=1.0)
-    plan_max_time_std_ms: float = Field(default=60.0, gt=0.0, le=500.0)
+    # ~0.6 s before contact, often before the bounce, when a few centimetres cannot be had yet, and
+    # the arm and the chair need the first plan early. A plan is revised until the cut-off, so this
+    # only keeps out a track's first fixes (metres, seconds); a court-8m ball 0.3 s after its launch
+    # already predicts ~0.5 m / 0.2 s (the bounce's uncertainty, mostly) with errors of a few cm.
+    plan_max_point_std_m: float = Field(default=0.6, gt=0.0, le=2.0)
+    plan_max_time_std_ms: float = Field(default=300.0, gt=0.0, le=1000.0)
     # After a swing the arm returns to the ready pose after this pause (the follow-through settles).
     ready_delay_ms: float = Field(default=300.0, ge=0.0)
     # Frozen/triggered transitions and the hit plane are checked at this rate.
