@@ -26,8 +26,24 @@ import numpy as np
 from esther_shared import schemas as s
 from esther_shared import wam
 from esther_shared.geometry import F64, rot_z
-from esther_strategizer.intercept import Contact, InterceptConfig, centre_in_chair, plan_contact, solve_shoulder_pitch
-from esther_strategizer.stroke import brake_knots, lead_time, move_knots, stroke_knots
+from esther_strategizer.intercept import (
+    Contact,
+    InterceptConfig,
+    ball_at_x,
+    centre_in_chair,
+    plan_contact,
+    shoulder_pitch_range,
+    solve_shoulder_pitch,
+)
+from esther_strategizer.stroke import (
+    SHOULDER_PITCH,
+    brake_knots,
+    joint_velocity_at_contact,
+    lead_time,
+    move_knots,
+    retarget_joint,
+    stroke_knots,
+)
 
 
 @dataclass(frozen=True)
@@ -55,6 +71,11 @@ class CoreConfig:
     # `confident` (a few cm) cannot hold yet: plan on predictions within these, refine as they improve.
     plan_max_point_std_m: float = 0.6
     plan_max_time_std_s: float = 0.3
+    # After the trigger the swing's timing is committed, but the bounce comes ~0.1 s later and with
+    # it the height to a few cm: shoulder pitch (which sets the height) is retargeted until this
+    # long before contact, when it changes by more than height_min_change_rad (~0.6 cm of racket).
+    swing_cutoff_s: float = 0.08
+    height_min_change_rad: float = 0.004
 
 
 Event = tuple[str, dict[str, Any]]
@@ -216,6 +237,9 @@ class StrategizerCore:
         if frozen:
             if goal_ok:
                 self._maybe_goal(now, c, msg.flight_id, out)
+            assert a is not None
+            if a.triggered and now < a.contact.t_contact - self.cfg.swing_cutoff_s:  # type: ignore[union-attr]
+                self._correct_height(now, msg, a, out)
             return out
         # Can the chair be there in time?
         d = c.chair[1] - self.base.y
@@ -339,6 +363,48 @@ class StrategizerCore:
                 contact=[round(float(x), 4) for x in c.point], t_contact=round(c.t_contact, 4),
                 t_trigger=round(self.active.t_trigger, 4), racket_speed=round(out.plan.racket_speed, 2),
                 chair=[round(float(x), 3) for x in c.chair], palm_yaw=round(float(c.q_contact[6]), 3))
+
+    def _correct_height(self, now: float, msg: s.BallPrediction, a: Active, out: Outputs) -> None:
+        """Retarget shoulder pitch in the swing so the racket meets the newly predicted height.
+
+        The racket's contact place (x, y) and time are committed; the ball reaches that x at
+        ``t_ball``, where it will be at height z. Shoulder pitch moves at ``v_c`` through contact, so
+        its contact value becomes the one reaching z's pitch at ``t_ball``.
+        """
+        c = a.contact
+        assert c is not None
+        ic = self.cfg.intercept
+        p, _, t_ball = ball_at_x(np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross, float(c.point[0]))
+        q2_ball, why = solve_shoulder_pitch(float(p[2]), self.shape, ic)
+        if q2_ball is None:
+            out.log("swing not corrected", plan_id=a.plan_id, reason=why)
+            return
+        v_c = float(joint_velocity_at_contact(self.shape)[SHOULDER_PITCH])
+        lo, hi = shoulder_pitch_range(self.shape, ic)
+        q2 = min(max(q2_ball - v_c * (t_ball - c.t_contact), lo), hi)
+        if abs(q2 - c.q_contact[SHOULDER_PITCH]) < self.cfg.height_min_change_rad:
+            return
+        t_s = now + self.cfg.command_lead_s
+        knots = retarget_joint(a.knots, a.start, t_s, SHOULDER_PITCH, q_c=q2, t_c=c.t_contact, shape=self.shape)
+        why = "no feasible retarget" if knots is None else wam.check_knots(knots)
+        if knots is None or why:
+            out.log("swing not corrected", plan_id=a.plan_id, reason=why, q2=round(q2, 4))
+            return
+        q_c = c.q_contact.copy()
+        q_c[SHOULDER_PITCH] = q2
+        point = c.point.copy()
+        point[2] = float(p[2])
+        self.plan_counter += 1
+        old = c
+        a.plan_id, a.start, a.knots = self.plan_counter, t_s, knots
+        a.contact = Contact(True, "", point, c.t_contact, q_c, c.chair, c.racket_velocity, c.ball_velocity)
+        a.t_end = t_s + knots.duration
+        out.command = _command(now, self.plan_counter, t_s, knots)
+        reason = (f"swing corrected: height {(point[2] - old.point[2]) * 100:+.1f} cm, ball "
+                  f"{(t_ball - c.t_contact) * 1e3:+.0f} ms from the planned contact")
+        out.plan = self._plan_msg(now, a, s.PlanStatus.TRIGGERED, reason)
+        out.log("swing corrected", plan_id=a.plan_id, q2=round(q2, 4), height=round(float(point[2]), 4),
+                ball_dt_ms=round((t_ball - c.t_contact) * 1e3, 1))
 
     def _plan_msg(self, now: float, a: Active, status: s.PlanStatus, reason: str) -> s.StrokePlan:
         c = a.contact

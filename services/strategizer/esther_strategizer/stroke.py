@@ -202,6 +202,88 @@ def stroke_knots(q_now: F64, v_now: F64, t_now: float, q_c: F64, t_c: float, *, 
     return _assemble(profiles), q_start, q_end, reason
 
 
+def tail_profile(knots: wam.Knots, start: float, t: float, j: int) -> Profile:
+    """Joint ``j`` of a trajectory (started at ``start``) from time ``t`` on, as a profile."""
+    tr = t - start
+    q, v, _ = knots.evaluate(tr)
+    i = int(np.searchsorted(knots.t, tr, side="right")) - 1
+    segs: list[tuple[float, float]] = []
+    if 0 <= i < len(knots.t) - 1:
+        segs.append((float(knots.t[i + 1] - tr), float(knots.qdd[i, j])))
+        segs.extend((float(knots.t[k + 1] - knots.t[k]), float(knots.qdd[k, j]))
+                    for k in range(i + 1, len(knots.t) - 1))
+    elif i < 0:
+        segs.append((float(knots.t[0] - tr), 0.0))
+        segs.extend((float(knots.t[k + 1] - knots.t[k]), float(knots.qdd[k, j])) for k in range(len(knots.t) - 1))
+    return Profile(t, float(q[j]), float(v[j]), tuple(x for x in segs if x[0] > 1e-12))
+
+
+def retarget_joint(knots: wam.Knots, start: float, t: float, j: int, *, q_c: float, t_c: float,
+                   shape: StrokeShape) -> wam.Knots | None:
+    """The trajectory from ``t`` with joint ``j`` (a swinging one) passing ``q_c`` at contact ``t_c``.
+
+    The other joints keep their motion exactly. Joint ``j`` keeps its contact velocity and its swing
+    after contact; before contact it takes, from its state at ``t``: its own swing shifted (if it has
+    not started it and can reach the new start in time), else two equal spans of constant
+    acceleration that meet (q_c, v_c) at t_c (None if that needs more than the joint's limit).
+    """
+    T = t_c - t
+    if T <= 1e-3:
+        return None
+    sw = swings(_with(np.zeros(7), j, q_c), shape)[j]
+    profiles = [tail_profile(knots, start, t, k) for k in range(7)]
+    p = profiles[j]
+    post = _after_contact(sw)
+    t_swing = t_c - sw.lead_s
+    segs: list[tuple[float, float]] | None = None
+    if t_swing > t:
+        prep = time_optimal(p.q0, p.v0, sw.q_start, shape.prep_speed_fraction * V_MAX[j],
+                            shape.prep_accel_fraction * A_MAX[j])
+        t_prep = sum(d for d, _ in prep)
+        if t + t_prep <= t_swing:
+            segs = [*prep, (t_swing - t - t_prep, 0.0), *_until_contact(sw), *post]
+    if segs is None:
+        h = 0.5 * T
+        S = 2.0 * (sw.v_contact - p.v0) / T
+        P = 8.0 * (q_c - p.q0 - p.v0 * T) / (T * T)
+        a1 = 0.5 * (P - S)
+        a2 = S - a1
+        if max(abs(a1), abs(a2)) > A_MAX[j] * (1.0 + 1e-9):
+            return None
+        segs = [(h, a1), (h, a2), *post]
+    profiles[j] = Profile(t, p.q0, p.v0, tuple(x for x in segs if x[0] > 1e-12))
+    return _assemble(profiles)
+
+
+def _with(q: F64, j: int, v: float) -> F64:
+    q = q.copy()
+    q[j] = v
+    return q
+
+
+def _until_contact(sw: Swing) -> list[tuple[float, float]]:
+    """The swing's segments from its start to contact (``lead_s`` of them)."""
+    out, left = [], sw.lead_s
+    for d, a in sw.segments:
+        if left <= 1e-12:
+            break
+        out.append((min(d, left), a))
+        left -= d
+    return out
+
+
+def _after_contact(sw: Swing) -> list[tuple[float, float]]:
+    """The swing's segments from contact to its end."""
+    out, skip = [], sw.lead_s
+    for d, a in sw.segments:
+        if skip >= d - 1e-12:
+            skip -= d
+            continue
+        out.append((d - skip, a))
+        skip = 0.0
+    return out
+
+
 def brake_knots(q_now: F64, v_now: F64, fraction: float = 1.0) -> wam.Knots:
     """Each joint decelerates at ``fraction`` of its limit to rest: a safe stop as a trajectory."""
     profiles = []
