@@ -27,17 +27,32 @@ class DetectionSettings(BaseModel):
     # the ball counts and the centroid is not pulled toward the lit side.
     refine_hsv_low: tuple[int, int, int] = (5, 90, 60)
     refine_hsv_high: tuple[int, int, int] = (30, 255, 255)
-    # ESTHER's code: MOG2 history 100, varThreshold 50 on the frame shrunk x0.4.
+    # ESTHER's code: MOG2 history 100, varThreshold 50 (it ran on the FHD frame shrunk x0.4).
     mog2_history: int = Field(default=100, ge=1)
     mog2_var_threshold: float = Field(default=50.0, gt=0.0)
-    shrink: float = Field(default=0.4, gt=0.05, le=1.0)
-    # Morphology on the motion mask: a 2x2 opening removes single-pixel speckle, then a 3x3
-    # dilation closes the moving blob so that its orange pixels survive the AND. Opening the
-    # orange mask itself would erase a far ball (6 px across at 11 m in FHD, 2.5 px once shrunk).
-    open_kernel_px: int = Field(default=2, ge=1, le=7)
+    # The background model's scale. None: the power of 1/2 that brings the eye's width nearest
+    # background_width_px (HD x1/8, VGA x1/4, FHD and 2K x1/16): MOG2 costs ~20 ns a pixel, and
+    # six rigs on two cores leave each ~1 ms for it. Shrinking averages pixels (as binning), so a
+    # far ball 2.5 px across is still 7 % of one small pixel's colour, a change MOG2 sees.
+    shrink: float | None = Field(default=None, gt=0.01, le=1.0)
+    background_width_px: int = Field(default=160, ge=16)
+    # OpenCV's floor on the model's variance is 4 DN^2 (a change of 14 DN is needed at
+    # varThreshold 50); an average of 64 pixels has 1/64 of the sensor's noise variance (2.8 DN
+    # -> 0.35 DN), so a floor of 1 DN^2 (7 DN, still 20 sigma) lets a far ball's diluted colour through.
+    mog2_var_min: float = Field(default=1.0, gt=0.0)
+    # A new mixture component's variance (OpenCV: 15 DN^2). The small frame's own noise is ~0.1 DN^2:
+    # starting lower lets the model settle to its floor within a few seconds of frames, not tens.
+    mog2_var_init: float = Field(default=4.0, gt=0.0)
+    # Morphology on the motion mask: a 3x3 dilation joins the small pixels a ball straddles and
+    # covers its full-resolution pixels. No opening by default: at the background model's scale a
+    # far ball is one pixel, which an opening would erase; speckle is removed instead by the
+    # orange test at full resolution (min_core_area_px).
+    open_kernel_px: int = Field(default=1, ge=1, le=7)
     dilate_kernel_px: int = Field(default=3, ge=1, le=9)
-    min_area_px: int = Field(default=2, ge=1, description="blob area at the shrunk scale, px")
-    max_area_px: int = Field(default=4000, ge=1)
+    max_area_px: int = Field(default=4000, ge=1, description="moving blob area at the small scale, px")
+    max_moving_blobs: int = Field(default=8, ge=1, le=64, description="moving blobs per eye tested for orange")
+    refine_margin_px: float = Field(default=3.0, ge=0.0, description="around a moving blob's window, full-res px")
+    min_core_area_px: int = Field(default=2, ge=1, description="strictly orange moving pixels, full resolution")
     max_candidates: int = Field(default=4, ge=1, le=16, description="blobs per eye tried for a stereo match")
     # Half-size of the search window around the predicted position, as a fraction of the image
     # width: a ball at 30 m/s and 5 m moves ~190 px (0.1 of the width) between frames at 30 fps.

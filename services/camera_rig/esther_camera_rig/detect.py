@@ -1,10 +1,11 @@
 """Stereo ball detection: the pure core of a rig (no bus, no clock; frames and stamps come in).
 
-Per eye: rectify and shrink in one remap (x0.4), MOG2 background subtraction on the shrunk frame,
-orange HSV threshold, a morphological opening, connected components; the largest moving orange
-blobs are searched first in a window around the predicted position and in the full frame when
-not found there (or when the track is lost). Each candidate is refined at full resolution in a
-rectified window around it (looser thresholds grown from the blob) to a sub-pixel centroid. The
+Per eye: the raw frame shrunk by area averaging (to ~160 px wide by default), MOG2 background
+subtraction on it, the motion mask dilated, connected components: the moving blobs, searched first
+in a window around the predicted position and in the full frame when not found there (or when
+the track is lost). In a rectified full-resolution window around each, the orange HSV threshold
+on the moving pixels, connected components, the largest grown by looser thresholds to a
+sub-pixel centroid. The
 two eyes' candidates are paired under the epipolar (row) constraint, triangulated from the
 disparity, carried into the world through the rig's extrinsics with a covariance from the noise
 model, and rejected outside the court volume or when inconsistent with the previous fix.
@@ -88,18 +89,46 @@ class _Track:
         self.x, self.y, self.t, self.misses = x, y, t, 0
 
 
+def background_scale(width: int, s: DetectionSettings) -> float:
+    """The background model's scale for an eye ``width`` px wide: ``s.shrink`` if set, else the power
+    of 1/2 that brings the width nearest ``s.background_width_px``."""
+    if s.shrink is not None:
+        return s.shrink
+    k = max(0, round(math.log2(max(width, 1) / s.background_width_px)))
+    return 0.5**k
+
+
 class EyeDetector:
-    """Candidate balls in one eye's raw image, in rectified full-resolution pixels."""
+    """Candidate balls in one eye's raw image, in rectified full-resolution pixels.
+
+    The background model runs on the raw frame shrunk by area averaging (successive 2x2 means, as
+    a sensor bins): a far ball a few pixels across survives as a fraction of one small pixel's
+    colour, which MOG2 sees change, where point sampling would miss it. The orange test is made
+    at full resolution, in rectified windows around the moving blobs, on the pixels the motion
+    mask covers.
+    """
 
     def __init__(self, rect: Rectification, eye: str, s: DetectionSettings) -> None:
         self.rect = rect
         self.eye = eye
         self.s = s
         self.size = rect.calib.size
-        self.small_maps = rect.scaled_maps(eye, s.shrink)
-        self.small_size = (self.small_maps[0].shape[1], self.small_maps[0].shape[0])
+        W, H = self.size
+        self.scale = background_scale(W, s)
+        k = math.log2(1.0 / self.scale)
+        self._halvings = round(k) if abs(k - round(k)) < 1e-9 else None
+        if self._halvings is not None:
+            sw, sh = W, H
+            for _ in range(self._halvings):
+                sw, sh = max(1, sw // 2), max(1, sh // 2)
+        else:
+            sw, sh = max(1, round(W * self.scale)), max(1, round(H * self.scale))
+        self.small_size = (sw, sh)
+        self.sx, self.sy = sw / W, sh / H
         self.mog2 = cv2.createBackgroundSubtractorMOG2(history=s.mog2_history, varThreshold=s.mog2_var_threshold,
                                                        detectShadows=False)
+        self.mog2.setVarMin(s.mog2_var_min)
+        self.mog2.setVarInit(max(s.mog2_var_init, s.mog2_var_min))
         self.open_kernel = np.ones((s.open_kernel_px, s.open_kernel_px), np.uint8)
         self.dilate_kernel = np.ones((s.dilate_kernel_px, s.dilate_kernel_px), np.uint8)
         self.grow_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
@@ -107,51 +136,81 @@ class EyeDetector:
         self.hi = np.array(s.hsv_high, np.uint8)
         self.rlo = np.array(s.refine_hsv_low, np.uint8)
         self.rhi = np.array(s.refine_hsv_high, np.uint8)
+        e = rect.calib.left if eye == "left" else rect.calib.right
+        self._K, self._dist = e.K, e.dist
+        self._R = rect.R1 if eye == "left" else rect.R2
+        self._P = rect.P1 if eye == "left" else rect.P2
+        self._fmaps = rect.float_maps(eye)
         self.track = _Track()
         self.last_rectify_ms = 0.0
 
     def shrink(self, raw: Image) -> Image:
-        return cv2.remap(raw, self.small_maps[0], self.small_maps[1], cv2.INTER_LINEAR)
+        """The raw frame at the background model's scale (area averaging)."""
+        if self._halvings is None:
+            return cv2.resize(raw, self.small_size, interpolation=cv2.INTER_AREA)
+        img = raw
+        for _ in range(self._halvings):
+            img = cv2.resize(img, (max(1, img.shape[1] // 2), max(1, img.shape[0] // 2)),
+                             interpolation=cv2.INTER_AREA)
+        return img
 
-    def _blobs_in(self, small: Image, fg: Image, win: Box) -> list[tuple[float, float, float, Box]]:
-        """(area, cx, cy, bbox) of moving orange blobs in the shrunk window (x0, y0, x1, y1)."""
+    def _raw_of(self, x: float, y: float) -> tuple[float, float]:
+        """Raw-image position of a rectified full-resolution pixel (nearest map entry)."""
+        W, H = self.size
+        xi, yi = min(max(round(x), 0), W - 1), min(max(round(y), 0), H - 1)
+        return float(self._fmaps[0][yi, xi]), float(self._fmaps[1][yi, xi])
+
+    def _blobs_in(self, fg: Image, win: Box) -> list[tuple[float, Box]]:
+        """(area, bbox) of moving blobs in the small window (x0, y0, x1, y1), largest first."""
         x0, y0, x1, y1 = win
-        sub = small[y0:y1, x0:x1]
-        if sub.size == 0:
+        sub = fg[y0:y1, x0:x1]
+        if sub.size == 0 or not sub.any():
             return []
-        hsv = cv2.cvtColor(sub, cv2.COLOR_BGR2HSV)
-        mask = cv2.inRange(hsv, self.lo, self.hi)
-        cv2.bitwise_and(mask, fg[y0:y1, x0:x1], dst=mask)
-        n, _labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        n, _labels, stats, _ = cv2.connectedComponentsWithStats(sub, connectivity=8)
         out = []
         for i in range(1, n):
             area = float(stats[i, cv2.CC_STAT_AREA])
-            if self.s.min_area_px <= area <= self.s.max_area_px:
+            if area <= self.s.max_area_px:
                 bx, by, bw, bh = (int(stats[i, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                               cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
-                out.append((area, float(cents[i, 0]) + x0, float(cents[i, 1]) + y0, (bx + x0, by + y0, bw, bh)))
+                out.append((area, (bx + x0, by + y0, bw, bh)))
         out.sort(key=lambda b: -b[0])
         return out
 
-    def _refine(self, raw: Image, bbox: Box) -> Blob | None:
-        """Sub-pixel centroid at full resolution, from the blob's rectified neighbourhood."""
-        sc = self.s.shrink
+    def _rect_window(self, bbox: Box) -> tuple[int, int, int, int] | None:
+        """The rectified full-resolution window covering a small-scale raw bbox, with a margin."""
         bx, by, bw, bh = bbox
+        m = self.s.refine_margin_px
+        xs = np.array([bx, bx + bw, bx, bx + bw, bx + bw / 2, bx + bw / 2, bx, bx + bw], float) / self.sx
+        ys = np.array([by, by, by + bh, by + bh, by, by + bh, by + bh / 2, by + bh / 2], float) / self.sy
+        pts = np.stack([xs - 0.5, ys - 0.5], axis=1).reshape(-1, 1, 2)
+        r = cv2.undistortPoints(pts, self._K, self._dist, R=self._R, P=self._P).reshape(-1, 2)
         W, H = self.size
-        margin = 3.0 / sc
-        x0 = max(0, math.floor(bx / sc - margin))
-        y0 = max(0, math.floor(by / sc - margin))
-        x1 = min(W, math.ceil((bx + bw) / sc + margin))
-        y1 = min(H, math.ceil((by + bh) / sc + margin))
+        x0 = max(0, math.floor(r[:, 0].min() - m))
+        y0 = max(0, math.floor(r[:, 1].min() - m))
+        x1 = min(W, math.ceil(r[:, 0].max() + m + 1))
+        y1 = min(H, math.ceil(r[:, 1].max() + m + 1))
         if x1 - x0 < 2 or y1 - y0 < 2:
             return None
-        roi = self.rect.rectify_roi(self.eye, raw, (x0, y0, x1, y1))
+        return x0, y0, x1, y1
+
+    def _refine(self, raw: Image, fg: Image, win: tuple[int, int, int, int]) -> Blob | None:
+        """The moving orange blob of a rectified full-resolution window, to a sub-pixel centroid."""
+        x0, y0, x1, y1 = win
+        roi = self.rect.rectify_roi(self.eye, raw, win)
+        # The motion mask under each rectified pixel (the maps give its raw position).
+        mx = self._fmaps[0][y0:y1, x0:x1] * self.sx
+        my = self._fmaps[1][y0:y1, x0:x1] * self.sy
+        moving = cv2.remap(fg, mx, my, cv2.INTER_NEAREST)
         hsv = cv2.cvtColor(roi, cv2.COLOR_BGR2HSV)
         core = cv2.inRange(hsv, self.lo, self.hi)
+        cv2.bitwise_and(core, moving, dst=core)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
         if n <= 1:
             return None
         k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        if stats[k, cv2.CC_STAT_AREA] < self.s.min_core_area_px:
+            return None
         ball = (labels == k).astype(np.uint8)
         # Grow the core by the looser thresholds, but only within a few pixels of it: the shaded
         # limb counts, an orange-ish background next to the ball does not.
@@ -166,7 +225,8 @@ class EyeDetector:
         return Blob(cx, cy, math.sqrt(m["m00"] / math.pi), m["m00"])
 
     def detect(self, raw: Image, t: float) -> tuple[list[Blob], float, float]:
-        """Candidates (largest first), and the ms spent rectifying and detecting."""
+        """Candidates (largest first), and the ms spent preparing frames (the background model's
+        shrink and the rectified windows) and detecting."""
         t0 = time.perf_counter()
         small = self.shrink(raw)
         t1 = time.perf_counter()
@@ -176,24 +236,35 @@ class EyeDetector:
         if self.s.dilate_kernel_px > 1:
             fg = cv2.dilate(fg, self.dilate_kernel)
         sw, sh = self.small_size
-        found = []
+        found: list[tuple[float, Box]] = []
         pred = self.track.predict(t, self.s.lost_after_frames)
         if pred is not None:
-            r = self.s.search_window_frac * self.size[0] * self.s.shrink
-            px, py = pred[0] * self.s.shrink, pred[1] * self.s.shrink
+            rx, ry = self._raw_of(*pred)
+            r = self.s.search_window_frac * self.size[0] * self.sx
+            px, py = rx * self.sx, ry * self.sy
             wx0, wy0 = max(0, int(px - r)), max(0, int(py - r))
             wx1, wy1 = min(sw, int(px + r) + 1), min(sh, int(py + r) + 1)
-            found = self._blobs_in(small, fg, (wx0, wy0, wx1, wy1))
+            found = self._blobs_in(fg, (wx0, wy0, wx1, wy1))
         if not found:
-            found = self._blobs_in(small, fg, (0, 0, sw, sh))
-        blobs = []
-        for _, _, _, bbox in found[: self.s.max_candidates]:
-            b = self._refine(raw, bbox)
+            found = self._blobs_in(fg, (0, 0, sw, sh))
+        blobs: list[Blob] = []
+        roi_s = 0.0
+        for _, bbox in found[: self.s.max_moving_blobs]:
+            win = self._rect_window(bbox)
+            if win is None:
+                continue
+            r0 = time.perf_counter()
+            b = self._refine(raw, fg, win)
+            roi_s += time.perf_counter() - r0
             if b is not None:
                 blobs.append(b)
+                if len(blobs) >= self.s.max_candidates:
+                    break
         blobs.sort(key=lambda b: -b.area)
         t2 = time.perf_counter()
-        return blobs, (t1 - t0) * 1e3, (t2 - t1) * 1e3
+        # The rectified windows' share of the refinement is counted as preparation (rectify).
+        prep_ms = (t1 - t0) * 1e3 + 0.5 * roi_s * 1e3
+        return blobs, prep_ms, (t2 - t1) * 1e3 - 0.5 * roi_s * 1e3
 
 
 @dataclass

@@ -155,6 +155,7 @@ class Rectification:
     _float_maps: dict[str, tuple[Image, Image]] = field(default_factory=dict, repr=False)
     P1: NDArray[np.float64] = field(default_factory=lambda: np.eye(3, 4))
     P2: NDArray[np.float64] = field(default_factory=lambda: np.eye(3, 4))
+    R2: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))  # the right eye's rectifying rotation
 
     @staticmethod
     def build(calib: StereoCalibration) -> Rectification:
@@ -169,6 +170,7 @@ class Rectification:
             calib=calib, f=float(P1[0, 0]), cx=float(P1[0, 2]), cy=float(P1[1, 2]), cx_right=float(P2[0, 2]),
             baseline_m=float(-P2[0, 3] / P2[0, 0]), R1=np.asarray(R1, dtype=float),
             maps_left=(ml[0], ml[1]), maps_right=(mr[0], mr[1]), P1=np.asarray(P1), P2=np.asarray(P2),
+            R2=np.asarray(R2, dtype=float),
         )
         fl = cv2.initUndistortRectifyMap(calib.left.K, calib.left.dist, R1, P1, (w, h), cv2.CV_32FC1)
         fr = cv2.initUndistortRectifyMap(calib.right.K, calib.right.dist, R2, P2, (w, h), cv2.CV_32FC1)

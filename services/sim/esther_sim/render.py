@@ -305,11 +305,12 @@ class _EyeView:
 
 _CACHE: OrderedDict[str, tuple[_EyeView, _EyeView]] = OrderedDict()
 _CACHE_SIZE = 12
-# Frame noise: NOISE_FRAMES pre-scaled noise fields per renderer, each with half the variance of the
-# sensor's noise at the static scene's pixel values; a frame adds or subtracts two different ones, in
-# 8-bit arithmetic without overflow: the static image keeps NOISE_HEADROOM_DN from 0 and 255 and
-# each field is clipped to +-NOISE_HEADROOM_DN / 2 (3.8 sigma for sigma 3 DN).
-NOISE_FRAMES = 6
+# Frame noise: NOISE_FRAMES pre-scaled noise fields per renderer, each with the variance of the
+# sensor's noise at the static scene's pixel values; a frame adds or subtracts one of them (16
+# combinations, never the previous one) in one 8-bit pass without overflow: the static image keeps
+# NOISE_HEADROOM_DN from 0 and 255 and each field is clipped to +-NOISE_HEADROOM_DN (4.7 sigma for
+# the brightest pixels' 3.4 DN). One pass over the frame is most of a frame's cost at HD.
+NOISE_FRAMES = 8
 NOISE_HEADROOM_DN = 16
 
 
@@ -542,17 +543,17 @@ class StereoRenderer:
         if noise:
             lo, hi = NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN
             self._static_u8 = np.clip(np.rint(lit), lo, hi).astype(np.uint8)
-            half = (self._sigma_of(lit) / math.sqrt(2.0)).astype(np.float32)
-            lim = NOISE_HEADROOM_DN // 2
+            sigma = self._sigma_of(lit)
+            lim = NOISE_HEADROOM_DN
             nrng = np.random.default_rng([seed, 7919])
             # int8 fields viewed as uint8: adding them wraps modulo 256, which is exact integer
             # addition while the true sum stays in 0..255 (guaranteed by the headroom).
-            self._noise = [np.clip(np.rint(nrng.standard_normal(half.shape, dtype=np.float32) * half), -lim, lim)
+            self._noise = [np.clip(np.rint(nrng.standard_normal(sigma.shape, dtype=np.float32) * sigma), -lim, lim)
                            .astype(np.int8).view(np.uint8) for _ in range(NOISE_FRAMES)]
         else:
             self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
             self._noise = []
-        self._last_noise: frozenset[tuple[int, bool]] = frozenset()
+        self._last_noise: tuple[int, bool] = (-1, False)
         self._still: dict[tuple[int, tuple[Distractor | None, ...], tuple[int, int, int, int]],
                           tuple[NDArray[np.bool_], F64]] = {}
 
@@ -620,16 +621,14 @@ class StereoRenderer:
         if not math.isfinite(exp) or exp < 0:
             raise ValueError(f"exposure must be a non-negative time, not {exposure_s!r}")
         if self._noise:
-            # Two different fields, each added or subtracted (60 combinations), never the last one.
+            # One field, added or subtracted, never the same as the last frame's.
             while True:
-                i, j = (int(v) for v in self.rng.choice(len(self._noise), 2, replace=False))
-                si, sj = (bool(v) for v in self.rng.integers(0, 2, 2))
-                combo = frozenset(((i, si), (j, sj)))
+                combo = (int(self.rng.integers(0, len(self._noise))), bool(self.rng.integers(0, 2)))
                 if combo != self._last_noise:
                     break
             self._last_noise = combo
-            frame = (np.add if si else np.subtract)(self._static_u8, self._noise[i])
-            (np.add if sj else np.subtract)(frame, self._noise[j], out=frame)
+            i, add = combo
+            frame = (np.add if add else np.subtract)(self._static_u8, self._noise[i])
         else:
             frame = self._static_u8.copy()
         noise = bool(self._noise)
