@@ -57,6 +57,8 @@ class CoreConfig:
     replan_min_change_m: float = 0.002
     replan_min_change_s: float = 0.001
     early_goal_min_change_m: float = 0.05
+    # The early move waits until the ball's lateral place at the plane is known to this (1 sigma).
+    early_max_std_m: float = 0.5
     chair_accel_mps2: float = 1.42
     chair_decel_mps2: float = 1.60
     chair_speed_mps: float = 2.0
@@ -138,7 +140,6 @@ class StrategizerCore:
         self.arm: s.ArmState | None = None
         self.flight_id: int | None = None
         self.flight_chair_x = 0.0
-        self.early_ys: list[float] = []
         self.early_goal_y: float | None = None
         self.confident_seen = False
         self.active: Active | None = None
@@ -197,13 +198,19 @@ class StrategizerCore:
         if self.confident_seen or self.base is None:
             return out
         # The ball's lateral position carried to the plane along its lateral velocity (a fed ball
-        # comes at the forehand diagonally: its y at the feeder is not its y at the plane).
+        # comes at the forehand diagonally: its y at the feeder is not its y at the plane), once its
+        # variance says it is worth moving for: a track's first states are metres off. A ball moving
+        # away from the robot (a return) or already past the plane is not followed.
         x, y = msg.position[0], msg.position[1]
         vx, vy = msg.velocity[0], msg.velocity[1]
         plane = self.flight_chair_x
-        y_plane = y + vy * (plane - x) / vx if vx < -0.5 and x > plane else y
-        self.early_ys.append(y_plane)
-        y_ball = float(np.mean(self.early_ys))
+        if not (vx < -0.5 and x > plane):
+            return out
+        dt = (plane - x) / vx
+        var = msg.position_covariance[1][1] + dt * dt * msg.velocity_covariance[1][1]
+        if math.sqrt(max(var, 0.0)) > self.cfg.early_max_std_m:
+            return out
+        y_ball = y + vy * dt
         y = y_ball - float(self.nominal_offset[1])
         if self.early_goal_y is None or abs(y - self.early_goal_y) > self.cfg.early_goal_min_change_m:
             self.early_goal_y = y
@@ -315,7 +322,6 @@ class StrategizerCore:
             return
         self.flight_id = flight_id
         self.flight_chair_x = self.base.x if self.base is not None else 0.0
-        self.early_ys = []
         self.early_goal_y = None
         self.confident_seen = False
         self.last_sent_plan = None

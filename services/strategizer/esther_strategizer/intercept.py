@@ -241,14 +241,19 @@ def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg:
         q1 = min(max(q1, -cfg.max_aim_yaw_rad), cfg.max_aim_yaw_rad)
         q2: float | None = None
         p_c = np.zeros(3)
-        for _ in range(3):
+        # Height sets pitch, pitch sets the racket's x, x sets the ball's height there: a fixed
+        # point, reached to 0.1 mm (a steep ball needs more than a few rounds).
+        for _ in range(12):
             if p[2] < cfg.min_height_m:
                 return _refused(f"contact height {p[2]:.2f} m below the minimum {cfg.min_height_m:.3f} m", p, v, t)
             q2, why = solve_shoulder_pitch(float(p[2]), shape, cfg)
             if q2 is None:
                 return _refused(why, p, v, t)
             p_c = Rz @ centre_in_chair(shape, q1, q2)
+            z_was = float(p[2])
             p, v, t = ball_at_x(point, velocity, t_cross, chair_x + float(p_c[0]))
+            if abs(float(p[2]) - z_was) < 1e-4:
+                break
         assert q2 is not None
         chair = (chair_x, float(p[1] - p_c[1]), yaw)
         q_c, V, v_out = aim_face(contact_q(shape, q1, q2), chair, v, cfg)
