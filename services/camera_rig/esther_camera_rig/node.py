@@ -119,6 +119,7 @@ class CameraRigNode(Node):
 
     def stop(self) -> None:
         self._stopped = True
+        self.ctx.log.info("%s", self.health().summary)
         self._stop_capture()
         if self.camera is not None:
             self.camera.close()
@@ -276,6 +277,9 @@ class CameraRigNode(Node):
             level = base.level
         exposure = self.camera.exposure_ms if self.camera is not None else None
         summary = f"{self.state}; {self.frames} frames, {self.published} detections, {self.reopens} reopens"
+        stale = getattr(self.camera, "stale_frames", None)
+        if stale:
+            summary += f", {stale} frames with stale truth"
         return Health(
             stamp=self.ctx.clock.now(), service=self.ctx.service, instance=self.ctx.instance, level=level,
             summary=summary[:200], last_error=(self.last_error or base.last_error)[:500],

@@ -54,6 +54,10 @@ class SimCamera(StereoCamera):
         self.exposure_ms = settings.exposure_ms
         self.renderer: render.StereoRenderer | None = None
         self._truth: deque[tuple[float, np.ndarray, np.ndarray, bool]] = deque(maxlen=128)
+        self._stamps: deque[float] = deque(maxlen=128)
+        # Frames exposed while the ball was in play but the newest truth was too old to say where
+        # it was (the world's messages late on a loaded machine): rendered without the ball.
+        self.stale_frames = 0
         self._seq = 0
         self._conf_dir: tempfile.TemporaryDirectory[str] | None = None
         self.distractors: list[render.Distractor] = []
@@ -82,13 +86,13 @@ class SimCamera(StereoCamera):
             return
         self._truth.append((truth.stamp, np.asarray(truth.ball_position, dtype=float),
                             np.asarray(truth.ball_velocity, dtype=float), truth.ball_in_play))
+        self._stamps.append(truth.stamp)
 
     def ball_at(self, t: float) -> tuple[np.ndarray, bool]:
         tr = self._truth
         if not tr:
             return np.zeros(3), False
-        stamps = [s[0] for s in tr]
-        i = bisect_right(stamps, t)
+        i = bisect_right(self._stamps, t)
         if i == 0:
             s0, p0, v0, vis = tr[0]
             dt = t - s0
@@ -109,19 +113,23 @@ class SimCamera(StereoCamera):
     # --- camera
     def connect(self) -> None:
         if self.renderer is None:
-            self.renderer = render.StereoRenderer(self.rig, self.resolution, seed=self.seed)
+            # The node detects on a frame before it grabs the next: the renderer's own buffers do.
+            self.renderer = render.StereoRenderer(self.rig, self.resolution, seed=self.seed, reuse_frames=True)
         self._connected = True
 
     def close(self) -> None:
         self._connected = False
 
     def grab(self, t_request: float | None = None) -> StereoFrame:
+        """The frame exposed up to ``t_request``; its pixels are valid until the next grab (copy to keep)."""
         self._require()
         if t_request is None:
             raise CameraError("a simulated camera captures at a court time: pass t_request")
         assert self.renderer is not None
         exp_s = self.settings.exposure_ms / 1000.0
         t_capture = t_request - exp_s / 2.0
+        if self._truth and self._truth[-1][3] and self._truth[-1][0] < t_request - _MAX_EXTRAPOLATION_S:
+            self.stale_frames += 1
         frame = self.renderer.render(t_capture, self.ball_at, exp_s, self.distractors)
         left, right = split_side_by_side(frame)
         self._seq += 1

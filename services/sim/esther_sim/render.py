@@ -302,6 +302,13 @@ class _EyeView:
     net_depth: F32
     net_lit: F32  # (H, W, 3) the net's colour, lit
 
+    @property
+    def world_to_cam(self) -> Pose:
+        inv = self.__dict__.get("_w2c")
+        if inv is None:
+            inv = self.__dict__["_w2c"] = self.pose.inverse()
+        return inv
+
 
 _CACHE: OrderedDict[str, tuple[_EyeView, _EyeView]] = OrderedDict()
 _CACHE_SIZE = 12
@@ -521,11 +528,14 @@ class StereoRenderer:
 
     ``seed`` fixes the noise sequence (frames are reproducible given the same calls);
     ``lighting_jitter`` perturbs the rig's gain and white balance by that relative amount
-    (drawn from the seed), for variety between runs.
+    (drawn from the seed), for variety between runs. With ``reuse_frames`` a frame is one of the
+    renderer's own buffers (the static scene with one of its noise fields, kept once made) and
+    is valid only until the next ``render`` call, which first puts back the pixels the last one
+    composited: as a camera driver's ring of buffers, it saves a pass over the whole frame.
     """
 
     def __init__(self, rig: SimRig, resolution: str = "HD", seed: int = 0, scene: SceneOptions | None = None,
-                 *, noise: bool = True, lighting_jitter: float = 0.0) -> None:
+                 *, noise: bool = True, lighting_jitter: float = 0.0, reuse_frames: bool = False) -> None:
         self.resolution = resolution.upper()
         self.width, self.height = resolution_size(self.resolution)
         self.rng = np.random.default_rng(seed)
@@ -554,6 +564,9 @@ class StereoRenderer:
             self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
             self._noise = []
         self._last_noise: tuple[int, bool] = (-1, False)
+        self.reuse_frames = reuse_frames
+        self._buffers: dict[tuple[int, bool], U8] = {}
+        self._undo: list[tuple[U8, int, int, int, int, U8]] = []
         self._still: dict[tuple[int, tuple[Distractor | None, ...], tuple[int, int, int, int]],
                           tuple[NDArray[np.bool_], F64]] = {}
 
@@ -564,7 +577,7 @@ class StereoRenderer:
 
     def _silhouette(self, view: _EyeView, c: F64, n: int = 96) -> tuple[F64, float, F64] | None:
         """Centroid, area and outline (px) of the ball's image: the projected tangency circle."""
-        pc = view.pose.inverse().apply(c)
+        pc = view.world_to_cam.apply(c)
         D = float(np.linalg.norm(pc))
         if pc[2] <= BALL_RADIUS_M * 1.5 or D <= BALL_RADIUS_M * 1.01:
             return None
@@ -628,9 +641,17 @@ class StereoRenderer:
                     break
             self._last_noise = combo
             i, add = combo
-            frame = (np.add if add else np.subtract)(self._static_u8, self._noise[i])
         else:
-            frame = self._static_u8.copy()
+            combo, i, add = (-1, False), -1, False
+        if self.reuse_frames:
+            for buf, y0, y1, x0, x1, saved in reversed(self._undo):
+                buf[y0:y1, x0:x1] = saved
+            self._undo.clear()
+            frame = self._buffers.get(combo)
+            if frame is None:
+                frame = self._buffers[combo] = self._base_frame(i, add)
+        else:
+            frame = self._base_frame(i, add)
         noise = bool(self._noise)
 
         ball_samples: list[F64] = []
@@ -650,20 +671,25 @@ class StereoRenderer:
                             distractors=distractors, noise=noise)
         return frame
 
+    def _base_frame(self, i: int, add: bool) -> U8:
+        """The static scene with noise field ``i`` added or subtracted (a new array)."""
+        if i < 0:
+            return self._static_u8.copy()
+        return (np.add if add else np.subtract)(self._static_u8, self._noise[i])
+
     def _time_samples(self, t: float, exp: float, ball_at: BallAt) -> int:
         """Enough samples across the exposure that the ball moves at most ~0.5 px between two."""
         if exp <= 0:
             return 1
-        ts = t + exp * np.linspace(-0.5, 0.5, 5)
         pts = []
-        for tt in ts:
+        for tt in (t - 0.5 * exp, t, t + 0.5 * exp):
             p, vis = ball_at(float(tt))
             if vis and np.all(np.isfinite(p)):
                 pts.append(np.asarray(p, dtype=float).reshape(3))
         if len(pts) < 2:
             return 8 if pts else 1
         cam = self.views[0].cam
-        pc = self.views[0].pose.inverse().apply(np.array(pts))
+        pc = self.views[0].world_to_cam.apply(np.array(pts))
         z = np.maximum(pc[:, 2], 0.1)
         uv = cam.fx * pc[:, :2] / z[:, None]
         length = float(np.linalg.norm(np.diff(uv, axis=0), axis=1).sum())
@@ -671,7 +697,7 @@ class StereoRenderer:
 
     def _bbox(self, view: _EyeView, pts: F64, radius_m: float) -> tuple[int, int, int, int] | None:
         """Pixel box (x0, y0, x1, y1) around the images of spheres at ``pts``, clipped; None if empty."""
-        pc = view.pose.inverse().apply(pts.reshape(-1, 3))
+        pc = view.world_to_cam.apply(pts.reshape(-1, 3))
         front = pc[:, 2] > 0.05
         if not front.any():
             return None
@@ -753,7 +779,10 @@ class StereoRenderer:
             # Noise at the composited values, drawn afresh.
             n = self.rng.standard_normal(val.shape, dtype=np.float32)
             val = np.clip(val, NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN) + n * self._sigma_of(val.astype(np.float32))
-        region = frame[y0:y0 + changed.shape[0], x0 + e * self.width:x1 + e * self.width]
+        ys, xs = slice(y0, y0 + changed.shape[0]), slice(x0 + e * self.width, x1 + e * self.width)
+        region = frame[ys, xs]
+        if self.reuse_frames:
+            self._undo.append((frame, ys.start, ys.stop, xs.start, xs.stop, region.copy()))
         region[changed] = np.clip(np.rint(val), 0, 255).astype(np.uint8)
 
     @staticmethod
@@ -791,12 +820,11 @@ class StereoRenderer:
         v, D, centres = v[keep], D[keep], centres[keep]
         u = v / D[:, None]
         # Pixels per radian near the ball: antialiasing works on the angular distance to the silhouette.
-        mid = view.pose.inverse().apply(centres[len(centres) // 2])
+        mid = view.world_to_cam.apply(centres[len(centres) // 2])
         ppr = view.cam.fx / max(1.0 + float(np.sum((mid[:2] / max(mid[2], 1e-3)) ** 2)), 1.0)
         cosang = np.einsum("hwc,kc->khw", dirs, u)  # (K, h, w)
-        # atan2 keeps precision at small angles where acos would not: sin from the cross product.
-        cross = np.cross(dirs[None, :, :, :], u[:, None, None, :])
-        sinang = np.linalg.norm(cross, axis=3)
+        # sin from 1 - cos^2 in double precision: ~1e-8 rad absolute, 1e-5 of a far ball's radius.
+        sinang = np.sqrt(np.maximum(1.0 - cosang * cosang, 0.0))
         ang = np.arctan2(sinang, cosang)
         alpha_ang = np.arcsin(np.minimum(BALL_RADIUS_M / D, 1.0))[:, None, None]
         k = np.clip((alpha_ang - ang) * ppr + 0.5, 0.0, 1.0)
@@ -804,10 +832,11 @@ class StereoRenderer:
         disc = b * b - (D * D - BALL_RADIUS_M**2)[:, None, None]
         t_hit = b - np.sqrt(np.maximum(disc, 0.0))
         k = np.where((t_hit < depth[None]) & (cosang > 0), k, 0.0)
-        p = o + t_hit[..., None] * dirs[None]
-        n = (p - centres[:, None, None, :]) / BALL_RADIUS_M
-        n /= np.maximum(np.linalg.norm(n, axis=3, keepdims=True), 1e-9)
-        sh = BALL_AMBIENT + BALL_DIFFUSE * np.clip(n @ LIGHT_DIR, 0.0, None)
+        # Shading: the normal at the hit point is (o + t d - c) / r, so n . L needs only d . L.
+        # Rays that graze past the ball (disc < 0, antialiased edge) take the nearest point's
+        # normal, clipped to unit length.
+        n_dot_l = (((o - centres) @ LIGHT_DIR)[:, None, None] + t_hit * (dirs @ LIGHT_DIR)[None]) / BALL_RADIUS_M
+        sh = BALL_AMBIENT + BALL_DIFFUSE * np.clip(n_dot_l, 0.0, 1.0)
         albedo = 255.0 * np.asarray(BALL_BGR)
         cov = k.sum(axis=0) / n_samples
         col = (k * sh).sum(axis=0)[..., None] * albedo / n_samples
