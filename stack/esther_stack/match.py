@@ -32,8 +32,9 @@ class MatchConfig:
     seed: int = 0
     vision: Literal["images", "model"] = "images"
     noise: Literal["rig", "original"] = "rig"
-    # VGA keeps six rendering and detecting rigs within real time on this 2-core machine.
-    resolution: Literal["2K", "FHD", "HD", "VGA"] = "VGA"
+    # HD: a court-8m ball is 2.4-6 px across at HD (1.2-3 px at VGA, too few for the orange threshold);
+    # a rig renders and detects an HD pair in ~4 ms (camera_rig README), six fit two cores at 25 Hz.
+    resolution: Literal["2K", "FHD", "HD", "VGA"] = "HD"
     rig_rate_hz: float = 25.0
     # Rigs on Wi-Fi: 40-100 ms from capture to arrival (paper: < 100 ms).
     latency_min_ms: float = 40.0
