@@ -70,11 +70,21 @@ def test_covariance_is_rotated_from_the_camera_and_depth_dominates(conf_path: Pa
         fix = res.fix or fix
     assert fix is not None
     w, v = np.linalg.eigh(fix.covariance)
-    # The camera looks along +x: the largest axis of the covariance is the world x axis.
-    assert abs(v[:, 2][0]) > 0.99
+    # The camera looks along +x: the largest axis of the covariance is the line of sight, ~the world x axis.
+    sight = (fix.position - det.rect_pose.t) / np.linalg.norm(fix.position - det.rect_pose.t)
+    assert abs(float(v[:, 2] @ sight)) > 0.999 and abs(v[:, 2][0]) > 0.98
     assert w[2] > 50 * w[1]
     D = fix.depth
-    assert w[2] == pytest.approx(1e-3 * D * D + 1e-4, rel=1e-6)
+    # Along the line of sight: the depth variance times |p / Z|^2 (the ray is ~on the optical axis here).
+    p_rect = det.rect_pose.inverse().apply(fix.position)
+    ray = p_rect / np.linalg.norm(p_rect)
+    assert float(ray @ det.rect_pose.R.T @ fix.covariance @ det.rect_pose.R @ ray) == pytest.approx(
+        (1e-3 * D * D + 1e-4) * float(np.sum((p_rect / D) ** 2)) + (1e-6 * D * D + 1e-6) * (1 - ray[2] ** 2), rel=1e-6)
+    # Off the optical axis the long axis follows the ray, not the camera's z axis.
+    off = np.array([0.8 * D, 0.1 * D, D])  # ~39 deg off axis
+    c = det.camera_covariance(off)
+    _, v2 = np.linalg.eigh(c)
+    assert abs(float(v2[:, 2] @ (off / np.linalg.norm(off)))) > 0.999
     # Coefficients fitted at twice this focal length: errors in pixels are the same, so 4x the variance.
     scaled = NoiseModel(lateral=(1e-6, 0.0, 1e-6), depth=(1e-3, 0.0, 1e-4), reference_focal_px=2 * det.rect.f)
     assert scaled.variances(D, det.rect.f)[2] == pytest.approx(4 * (1e-3 * D * D + 1e-4))

@@ -328,6 +328,17 @@ class StereoDetector:
         sigma = math.sqrt(float(np.trace(cov) + np.trace(last.covariance)))
         return dist <= c.max_speed_mps * (t - last.t) + c.gate_sigma * sigma
 
+    def camera_covariance(self, p_rect: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Covariance of a triangulated point in the rectified left camera: the lateral variance
+        across both image axes, and the depth variance along the line of sight. A disparity error
+        moves the point along its ray, p = Z (x/f, y/f, 1), so off the optical axis the depth
+        error also moves it sideways by (x/f) dZ; a camera-axis-aligned matrix would miss that
+        (at 40 deg off axis, 0.8 of the depth error)."""
+        Z = float(p_rect[2])
+        lat, _, dep = self.noise.variances(Z, self.rect.f)
+        J = p_rect / Z
+        return np.diag([lat, lat, 0.0]) + dep * np.outer(J, J)
+
     def process(self, left_raw: Image, right_raw: Image, stamp: float) -> FrameResult:
         t0 = time.perf_counter()
         lb, lr_ms, ld_ms = self.left.detect(left_raw, stamp)
@@ -355,8 +366,7 @@ class StereoDetector:
             else:
                 p_rect, Z = tri
                 p_world = self.rect_pose.apply(p_rect)
-                var = self.noise.variances(Z, self.rect.f)
-                cov = self.rect_pose.R @ np.diag(var) @ self.rect_pose.R.T
+                cov = self.rect_pose.R @ self.camera_covariance(p_rect) @ self.rect_pose.R.T
                 cov = 0.5 * (cov + cov.T)
                 # Both eyes' tracks follow the pair whatever the verdict: a rejected ball is still there.
                 self.left.track.update(a.x, a.y, stamp)

@@ -53,8 +53,9 @@ class SimCameraSettings(BaseModel):
     type: Literal["sim"] = "sim"
     layout: str = Field(default="court", description="rig layout of the simulated court: name or path")
     rig: str | None = Field(default=None, description="rig of the layout (default: the instance)")
-    # VGA keeps six simulated rigs within real time on a 2-core machine.
-    resolution: Resolution = "VGA"
+    # HD: the smallest mode in which a ball 15 m away is still ~2.5 px across (VGA: 1.2 px, lost to
+    # the orange threshold); six simulated HD rigs render and detect within real time on two cores.
+    resolution: Resolution = "HD"
     fps: float = Field(default=30.0, gt=0.0, le=100.0)
     exposure_ms: float = Field(default=2.0, gt=0.0, le=50.0)
     person: bool = False

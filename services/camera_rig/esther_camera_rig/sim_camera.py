@@ -2,8 +2,11 @@
 
 The world publishes ``SimTruth`` at ~250 Hz (``keys.sim_truth``); the node hands every sample to
 ``feed()`` (the harness or a benchmark may call it directly). A frame asked for at court time
-``t`` is exposed over ``[t - exposure, t]``, so the truth covering it has already arrived; its
-capture stamp is the middle of that exposure. The ball's path inside the exposure is
+``t`` is exposed over ``[t - exposure, t]``; its capture stamp is the middle of that exposure.
+When the truth lags (a loaded machine delivers the world's messages tens of ms late) the
+exposure ends at the newest truth instead, never earlier than half a frame after the last one:
+the frame shows what the world says, with an honest, earlier capture stamp (its extra latency
+shows up as capture-to-detection time), rather than a court without the ball. The ball's path inside the exposure is
 interpolated between truth samples (ballistic from the nearest earlier one when the next has
 not arrived), so motion blur follows the true path.
 """
@@ -28,6 +31,8 @@ from esther_sim import render
 _G = np.array([0.0, 0.0, -GRAVITY_MPS2])
 # Truth older than this (s) no longer says where the ball is: it is treated as not visible.
 _MAX_EXTRAPOLATION_S = 0.02
+# Truth later than this is a stopped world, not a slow one: frames go on at the requested times.
+_MAX_LAG_S = 0.15
 
 
 def person_walking(t: float) -> tuple[float, float]:
@@ -58,6 +63,7 @@ class SimCamera(StereoCamera):
         # Frames exposed while the ball was in play but the newest truth was too old to say where
         # it was (the world's messages late on a loaded machine): rendered without the ball.
         self.stale_frames = 0
+        self._last_end = -float("inf")
         self._seq = 0
         self._conf_dir: tempfile.TemporaryDirectory[str] | None = None
         self.distractors: list[render.Distractor] = []
@@ -127,9 +133,15 @@ class SimCamera(StereoCamera):
             raise CameraError("a simulated camera captures at a court time: pass t_request")
         assert self.renderer is not None
         exp_s = self.settings.exposure_ms / 1000.0
-        t_capture = t_request - exp_s / 2.0
-        if self._truth and self._truth[-1][3] and self._truth[-1][0] < t_request - _MAX_EXTRAPOLATION_S:
-            self.stale_frames += 1
+        t_end = t_request
+        if self._truth:
+            newest, in_play = self._truth[-1][0], self._truth[-1][3]
+            if t_request - _MAX_LAG_S < newest < t_request:
+                t_end = min(t_request, max(newest, self._last_end + 0.5 / self.fps))
+            if in_play and newest < t_end - _MAX_EXTRAPOLATION_S:
+                self.stale_frames += 1
+        self._last_end = t_end
+        t_capture = t_end - exp_s / 2.0
         frame = self.renderer.render(t_capture, self.ball_at, exp_s, self.distractors)
         left, right = split_side_by_side(frame)
         self._seq += 1

@@ -556,10 +556,16 @@ class StereoRenderer:
             sigma = self._sigma_of(lit)
             lim = NOISE_HEADROOM_DN
             nrng = np.random.default_rng([seed, 7919])
+            # One field of normal draws, 1/8 larger than the frame; field i is its window at a
+            # random offset, so each pixel gets NOISE_FRAMES different draws (drawing them all
+            # costs seconds at HD, with six rigs starting at once).
+            n_px = sigma.size
+            draws = nrng.standard_normal(n_px + n_px // 8 + 1, dtype=np.float32)
+            offsets = nrng.choice(n_px // 8, NOISE_FRAMES, replace=False)
             # int8 fields viewed as uint8: adding them wraps modulo 256, which is exact integer
             # addition while the true sum stays in 0..255 (guaranteed by the headroom).
-            self._noise = [np.clip(np.rint(nrng.standard_normal(sigma.shape, dtype=np.float32) * sigma), -lim, lim)
-                           .astype(np.int8).view(np.uint8) for _ in range(NOISE_FRAMES)]
+            self._noise = [np.clip(np.rint(draws[o:o + n_px].reshape(sigma.shape) * sigma), -lim, lim)
+                           .astype(np.int8).view(np.uint8) for o in offsets]
         else:
             self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
             self._noise = []
