@@ -160,3 +160,44 @@ def test_plans_on_predictions_certain_enough_for_the_swing_before_they_are_confi
     assert c.on_prediction(vague_t, 0.0).plan is None
     out = c.on_prediction(good, 0.0)
     assert out.plan is not None and out.plan.status == s.PlanStatus.PLANNED
+
+
+def test_in_the_swing_only_shoulder_pitch_is_retargeted_to_the_newly_known_height() -> None:
+    """After the trigger the bounce reveals the height: the shoulder meets it, nothing else moves."""
+    from esther_strategizer.stroke import SHOULDER_PITCH
+
+    c = core()
+    first = c.on_prediction(pred(1.0), 1.0)
+    assert first.plan is not None
+    t_trig, t_c = first.plan.t_trigger, first.plan.t_contact
+    c.tick(t_trig - c.cfg.replan_cutoff_s - c.cfg.command_lead_s + 1e-6)
+    assert c.tick(t_trig + 1e-6).plan.status == s.PlanStatus.TRIGGERED
+    old = c.active
+    assert old is not None and old.contact is not None
+    old_knots, old_start, old_q2 = old.knots, old.start, float(old.contact.q_contact[SHOULDER_PITCH])
+    now = t_trig + 0.2  # after the bounce
+    vague = pred(now, z=1.25, t_cross=2.0).model_copy(
+        update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.1**2))})
+    assert c.on_prediction(vague, now).command is None  # 10 cm sigma: not chased
+    out = c.on_prediction(pred(now, z=1.25, t_cross=2.0), now)
+    assert out.command is not None and out.plan is not None
+    assert out.plan.status == s.PlanStatus.TRIGGERED and "swing corrected" in out.plan.reason
+    k = wam.Knots(np.array([p.t for p in out.command.points]), np.array([p.q for p in out.command.points]),
+                  np.array([p.qd for p in out.command.points]), np.array([p.qdd for p in out.command.points]))
+    assert wam.check_knots(k) == ""
+    start = out.command.start
+    q_new, qd_new, _ = k.evaluate(t_c - start)
+    _, qd_old, _ = old_knots.evaluate(t_c - old_start)
+    # the racket meets the lower ball: shoulder pitch lower at contact (q larger), same speed
+    assert q_new[SHOULDER_PITCH] > old_q2 + 0.03
+    assert qd_new[SHOULDER_PITCH] == pytest.approx(qd_old[SHOULDER_PITCH], abs=1e-6)
+    others = [j for j in range(7) if j != SHOULDER_PITCH]
+    for t in np.linspace(start, t_c + 0.2, 30):
+        a, b = k.evaluate(t - start)[0], old_knots.evaluate(t - old_start)[0]
+        assert np.allclose(a[others], b[others], atol=1e-9)
+    # it starts where the running trajectory is at its start (the driver's continuity check)
+    assert np.allclose(k.q[0], old_knots.evaluate(start - old_start)[0], atol=1e-9)
+    # the new height is what a racket at the new joint angles reaches
+    face = wam.face_from_tool(wam.frames(np.asarray(out.plan.q_contact))[-1])
+    chair = wam.chair_pose(*c.active.contact.chair) @ wam.MOUNT
+    assert float(face.transformed(chair).centre[2]) == pytest.approx(out.plan.contact_point[2], abs=0.03)

@@ -114,7 +114,7 @@ def test_contact_heights_outside_the_stroke_are_refused_with_the_reason() -> Non
     assert not low.ok and "below the minimum" in low.reason
     high = plan_contact(np.array([0.0, -1.1, 1.95]), v, 2.0, 0.0, IC)
     assert not high.ok and "above the stroke's reach" in high.reason
-    shape = StrokeShape(shoulder_pitch_speed_rps=6.0, shoulder_cruise_s=0.4)  # the shoulder's range runs out
+    shape = StrokeShape(shoulder_pitch_speed_rps=3.0, shoulder_cruise_s=0.2)  # the shoulder's range runs out (1.14 m)
     low_reach = plan_contact(np.array([0.0, -1.1, 0.9]), v, 2.0, 0.0, InterceptConfig(shape=shape))
     assert not low_reach.ok and "below the stroke's reach" in low_reach.reason
 

@@ -78,6 +78,9 @@ class CoreConfig:
     # long before contact, when it changes by more than height_min_change_rad (~0.6 cm of racket).
     swing_cutoff_s: float = 0.08
     height_min_change_rad: float = 0.004
+    # ... on predictions whose height is known to this (1 sigma): the first ones after the bounce
+    # are ~10-20 cm off and would make the shoulder chase them.
+    swing_max_height_std_m: float = 0.05
 
 
 Event = tuple[str, dict[str, Any]]
@@ -379,6 +382,8 @@ class StrategizerCore:
         """
         c = a.contact
         assert c is not None
+        if math.sqrt(max(msg.covariance[2][2], 0.0)) > self.cfg.swing_max_height_std_m:
+            return
         ic = self.cfg.intercept
         p, _, t_ball = ball_at_x(np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross, float(c.point[0]))
         q2_ball, why = solve_shoulder_pitch(float(p[2]), self.shape, ic)

@@ -29,6 +29,9 @@ class StrokeSettings(BaseModel):
     shoulder_pitch_speed_rps: float = Field(default=2.0, gt=0.0, le=6.3)
     # Cruise window of the shoulder around contact: contact-time errors of +-50 ms keep the same speed.
     shoulder_cruise_ms: float = Field(default=100.0, ge=0.0, le=400.0)
+    # The shoulder swings at this share of its acceleration limit; the rest retargets it in the swing
+    # to the height the bounce reveals (0.7: corrections of ~10 cm until ~0.15 s before contact).
+    shoulder_accel_fraction: float = Field(default=0.7, gt=0.1, le=1.0)
     # -pi/2 turns the elbow's axis so that its swing adds to the base yaw's (computed in the tests).
     shoulder_yaw_rad: float = -math.pi / 2
     # The original's fixed wrist (wrist yaw -0.9, wrist pitch 0); palm yaw sets the face per stroke.
@@ -87,6 +90,7 @@ class StrategizerSettings(ServiceSettings):
         shape = StrokeShape(
             base_yaw_speed_rps=st.base_yaw_speed_rps, elbow_swing_rad=st.elbow_swing_rad,
             shoulder_pitch_speed_rps=st.shoulder_pitch_speed_rps, shoulder_cruise_s=st.shoulder_cruise_ms / 1e3,
+            shoulder_accel_fraction=st.shoulder_accel_fraction,
             shoulder_yaw_rad=st.shoulder_yaw_rad, wrist_yaw_rad=st.wrist_yaw_rad, wrist_pitch_rad=st.wrist_pitch_rad,
             prep_speed_fraction=st.prep_speed_fraction, prep_accel_fraction=st.prep_accel_fraction,
         )

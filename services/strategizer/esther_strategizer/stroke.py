@@ -40,6 +40,9 @@ class StrokeShape:
     elbow_swing_rad: float = 0.9
     shoulder_pitch_speed_rps: float = 2.0
     shoulder_cruise_s: float = 0.1
+    # Shoulder pitch swings at this share of its acceleration limit: the rest lets it be retargeted
+    # in the swing, after the bounce, to the height then known (strategizer core: swing corrections).
+    shoulder_accel_fraction: float = 0.7
     shoulder_yaw_rad: float = -math.pi / 2
     wrist_yaw_rad: float = -0.9
     wrist_pitch_rad: float = 0.0
@@ -148,7 +151,7 @@ def swings(q_c: F64, shape: StrokeShape) -> dict[int, Swing]:
     T = ve / a
     out[ELBOW] = Swing(T, q_c[ELBOW] + A, ((T, -a), (T, a)), q_c[ELBOW] - A, -ve)
     # Shoulder pitch: trapezoid cruising upward (q decreasing) through contact.
-    a = A_MAX[SHOULDER_PITCH]
+    a = shape.shoulder_accel_fraction * A_MAX[SHOULDER_PITCH]
     w = min(shape.shoulder_pitch_speed_rps, V_MAX[SHOULDER_PITCH])
     Ta, c = w / a, shape.shoulder_cruise_s
     D = 0.5 * w * Ta + 0.5 * w * c
@@ -226,6 +229,7 @@ def retarget_joint(knots: wam.Knots, start: float, t: float, j: int, *, q_c: flo
     after contact; before contact it takes, from its state at ``t``: its own swing shifted (if it has
     not started it and can reach the new start in time), else two equal spans of constant
     acceleration that meet (q_c, v_c) at t_c (None if that needs more than the joint's limit).
+    The shift's preparation may use the joint's full limits: the swing is on, there is no later.
     """
     T = t_c - t
     if T <= 1e-3:
@@ -237,22 +241,41 @@ def retarget_joint(knots: wam.Knots, start: float, t: float, j: int, *, q_c: flo
     t_swing = t_c - sw.lead_s
     segs: list[tuple[float, float]] | None = None
     if t_swing > t:
-        prep = time_optimal(p.q0, p.v0, sw.q_start, shape.prep_speed_fraction * V_MAX[j],
-                            shape.prep_accel_fraction * A_MAX[j])
+        prep = time_optimal(p.q0, p.v0, sw.q_start, V_MAX[j], A_MAX[j])
         t_prep = sum(d for d, _ in prep)
         if t + t_prep <= t_swing:
             segs = [*prep, (t_swing - t - t_prep, 0.0), *_until_contact(sw), *post]
     if segs is None:
-        h = 0.5 * T
-        S = 2.0 * (sw.v_contact - p.v0) / T
-        P = 8.0 * (q_c - p.q0 - p.v0 * T) / (T * T)
-        a1 = 0.5 * (P - S)
-        a2 = S - a1
-        if max(abs(a1), abs(a2)) > A_MAX[j] * (1.0 + 1e-9):
+        two = _two_spans((p.q0, p.v0), (q_c, sw.v_contact), T)
+        if two is None or max(abs(two[0][1]), abs(two[1][1])) > A_MAX[j] * (1.0 + 1e-9):
             return None
-        segs = [(h, a1), (h, a2), *post]
+        segs = [*two, *post]
     profiles[j] = Profile(t, p.q0, p.v0, tuple(x for x in segs if x[0] > 1e-12))
     return _assemble(profiles)
+
+
+def _two_spans(start: tuple[float, float], end: tuple[float, float], T: float, n: int = 64,
+               ) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """Two spans of constant acceleration from ``start`` to ``end`` (q, v) in ``T``, the split chosen
+    (on a grid of ``n``) for the smallest peak acceleration: bang-bang-like, within reach of a
+    joint's limit where two equal halves are not."""
+    (q0, v0), (q1, v1) = start, end
+    best: tuple[float, tuple[tuple[float, float], tuple[float, float]]] | None = None
+    dv, dq = v1 - v0, q1 - q0 - v0 * T
+    for i in range(1, n):
+        t1 = T * i / n
+        t2 = T - t1
+        # a1 t1 + a2 t2 = dv;  a1 (t1^2 / 2 + t1 t2) + a2 t2^2 / 2 = dq
+        m11, m12, m21, m22 = t1, t2, 0.5 * t1 * t1 + t1 * t2, 0.5 * t2 * t2
+        det = m11 * m22 - m12 * m21
+        if abs(det) < 1e-15:
+            continue
+        a1 = (dv * m22 - m12 * dq) / det
+        a2 = (m11 * dq - m21 * dv) / det
+        peak = max(abs(a1), abs(a2))
+        if best is None or peak < best[0]:
+            best = (peak, ((t1, a1), (t2, a2)))
+    return None if best is None else best[1]
 
 
 def _with(q: F64, j: int, v: float) -> F64:
