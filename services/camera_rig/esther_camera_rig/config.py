@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import yaml
@@ -54,6 +54,12 @@ class DetectionSettings(BaseModel):
     refine_margin_px: float = Field(default=3.0, ge=0.0, description="around a moving blob's window, full-res px")
     min_core_area_px: int = Field(default=2, ge=1, description="strictly orange moving pixels, full resolution")
     max_candidates: int = Field(default=4, ge=1, le=16, description="blobs per eye tried for a stereo match")
+    # How the right eye is searched. "epipolar": along the rectified rows of the left eye's moving
+    # orange candidates (the disparities of depths from min_depth_m out), at full resolution; the
+    # left's background model has already said they move, and the right's whole-frame pass (its
+    # shrink and MOG2, ~40 % of a pair's detection) is saved. "both": each eye's own pipeline.
+    stereo_search: Literal["epipolar", "both"] = "epipolar"
+    min_depth_m: float = Field(default=1.0, gt=0.1, description="nearest ball searched for in the right eye")
     # Half-size of the search window around the predicted position, as a fraction of the image
     # width: a ball at 30 m/s and 5 m moves ~190 px (0.1 of the width) between frames at 30 fps.
     search_window_frac: float = Field(default=0.125, gt=0.0, le=1.0)

@@ -197,32 +197,60 @@ class EyeDetector:
     def _refine(self, raw: Image, fg: Image, win: tuple[int, int, int, int]) -> Blob | None:
         """The moving orange blob of a rectified full-resolution window, to a sub-pixel centroid."""
         x0, y0, x1, y1 = win
-        roi = self.rect.rectify_roi(self.eye, raw, win)
         # The motion mask under each rectified pixel (the maps give its raw position).
         mx = self._fmaps[0][y0:y1, x0:x1] * self.sx
         my = self._fmaps[1][y0:y1, x0:x1] * self.sy
         moving = cv2.remap(fg, mx, my, cv2.INTER_NEAREST)
+        found = self.orange_blobs(raw, win, moving, 1)
+        return found[0] if found else None
+
+    def orange_blobs(self, raw: Image, win: tuple[int, int, int, int], moving: Image | None,
+                     limit: int) -> list[Blob]:
+        """Up to ``limit`` orange blobs (largest first) of a rectified full-resolution window, each
+        to a sub-pixel centroid; only pixels of ``moving`` count when it is given."""
+        x0, y0, _, _ = win
+        roi = self.rect.rectify_roi(self.eye, raw, win)
         hsv = cv2.cvtColor(roi, cv2.COLOR_BGR2HSV)
         core = cv2.inRange(hsv, self.lo, self.hi)
-        cv2.bitwise_and(core, moving, dst=core)
+        if moving is not None:
+            cv2.bitwise_and(core, moving, dst=core)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
         if n <= 1:
-            return None
-        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-        if stats[k, cv2.CC_STAT_AREA] < self.s.min_core_area_px:
-            return None
-        ball = (labels == k).astype(np.uint8)
-        # Grow the core by the looser thresholds, but only within a few pixels of it: the shaded
-        # limb counts, an orange-ish background next to the ball does not.
-        loose = cv2.inRange(hsv, self.rlo, self.rhi)
-        near = cv2.dilate(ball, self.grow_kernel)
-        grown = cv2.bitwise_and(loose, loose, mask=near)
-        grown = cv2.bitwise_or(grown, ball * 255)
-        m = cv2.moments(grown, binaryImage=True)
-        if m["m00"] < self.s.min_refined_area_px:
-            return None
-        cx, cy = m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0
-        return Blob(cx, cy, math.sqrt(m["m00"] / math.pi), m["m00"])
+            return []
+        loose: Image | None = None
+        out = []
+        for k in 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:limit]:
+            if stats[k, cv2.CC_STAT_AREA] < self.s.min_core_area_px:
+                break
+            ball = (labels == k).astype(np.uint8)
+            # Grow the core by the looser thresholds, but only within a few pixels of it: the shaded
+            # limb counts, an orange-ish background next to the ball does not.
+            if loose is None:
+                loose = cv2.inRange(hsv, self.rlo, self.rhi)
+            near = cv2.dilate(ball, self.grow_kernel)
+            grown = cv2.bitwise_and(loose, loose, mask=near)
+            grown = cv2.bitwise_or(grown, ball * 255)
+            m = cv2.moments(grown, binaryImage=True)
+            if m["m00"] < self.s.min_refined_area_px:
+                continue
+            cx, cy = m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0
+            out.append(Blob(cx, cy, math.sqrt(m["m00"] / math.pi), m["m00"]))
+        return out
+
+    def search_band(self, raw: Image, other: Blob, max_disparity_px: float) -> list[Blob]:
+        """Orange blobs of this (right) eye along the epipolar band of the other eye's candidate:
+        its rows (within the epipolar tolerance and the blob's size), at disparities from
+        ``min_disparity_px`` to ``max_disparity_px``."""
+        s, (W, H) = self.s, self.size
+        pad = 1.5 * other.radius + s.refine_margin_px
+        y0 = max(0, math.floor(other.y - s.epipolar_tol_px - pad))
+        y1 = min(H, math.ceil(other.y + s.epipolar_tol_px + pad) + 1)
+        x_zero = other.x - (self.rect.cx - self.rect.cx_right)  # where a point at infinity would be
+        x0 = max(0, math.floor(x_zero - max_disparity_px - pad))
+        x1 = min(W, math.ceil(x_zero - s.min_disparity_px + pad) + 1)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return []
+        return self.orange_blobs(raw, (x0, y0, x1, y1), None, s.max_candidates)
 
     def detect(self, raw: Image, t: float) -> tuple[list[Blob], float, float]:
         """Candidates (largest first), and the ms spent preparing frames (the background model's
@@ -291,6 +319,7 @@ class StereoDetector:
         self.right = EyeDetector(self.rect, "right", self.settings)
         # Rectified left camera in the world: p_cam = R1^T p_rect.
         self.rect_pose = Pose(self.camera_pose.R @ self.rect.R1.T, self.camera_pose.t)
+        self._max_disparity_px = self.rect.f * self.rect.baseline_m / self.settings.min_depth_m
         self._last: _LastFix | None = None
 
     def _pair(self, lb: list[Blob], rb: list[Blob]) -> tuple[Blob, Blob] | None:
@@ -342,7 +371,16 @@ class StereoDetector:
     def process(self, left_raw: Image, right_raw: Image, stamp: float) -> FrameResult:
         t0 = time.perf_counter()
         lb, lr_ms, ld_ms = self.left.detect(left_raw, stamp)
-        rb, rr_ms, rd_ms = self.right.detect(right_raw, stamp)
+        if self.settings.stereo_search == "epipolar":
+            tr = time.perf_counter()
+            rb: list[Blob] = []
+            for a in lb:
+                for b in self.right.search_band(right_raw, a, self._max_disparity_px):
+                    if all(abs(b.x - c.x) > 0.5 or abs(b.y - c.y) > 0.5 for c in rb):  # bands overlap
+                        rb.append(b)
+            rr_ms, rd_ms = 0.0, (time.perf_counter() - tr) * 1e3
+        else:
+            rb, rr_ms, rd_ms = self.right.detect(right_raw, stamp)
         t1 = time.perf_counter()
         rect_ms, det_ms = lr_ms + rr_ms, ld_ms + rd_ms
         res = FrameResult(None, "no ball", rect_ms, det_ms, 0.0, 0.0, len(lb), len(rb))
@@ -350,6 +388,8 @@ class StereoDetector:
             if not blobs:
                 eye.track.misses += 1
         if not lb or not rb:
+            if lb and self.settings.stereo_search == "epipolar":
+                res.reason = "no stereo match"
             res.total_ms = (time.perf_counter() - t0) * 1e3
             return res
         pair = self._pair(lb, rb)
