@@ -4,13 +4,16 @@ liveliness, structured logs, and statistics and health on the bus."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
 import time
 from importlib.metadata import entry_points
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -155,6 +158,21 @@ def run(node_cls: type[Node], settings: ServiceSettings, stop_event: threading.E
         scheduler.stop()
         bus.close()
     return 0
+
+
+def exit_process(code: int) -> NoReturn:
+    """End a service's process once ``run`` has stopped it: flush, then ``os._exit``.
+
+    After the bus is closed zenoh's own threads may still be unwinding; the interpreter's
+    finalisation tearing them down now and then aborts the process ("FATAL: exception not
+    rethrown", SIGABRT) and turns a clean stop into a crash. Everything is stopped and flushed
+    by now, so nothing is lost by skipping finalisation.
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def main(node_cls: type[Node] | None = None, argv: list[str] | None = None) -> int:

@@ -56,7 +56,7 @@ def service(
     except (ConfigError, KeyError, TypeError) as exc:
         raise fail(str(exc).strip('"')) from None
     setup_logging(cls.service, settings.instance, settings.log_level)
-    raise typer.Exit(runtime.run(cls, settings, insecure=insecure))
+    runtime.exit_process(runtime.run(cls, settings, insecure=insecure))
 
 
 @app.command()

@@ -11,7 +11,7 @@ from esther_shared import schemas as s
 from esther_shared.config import load_settings
 from esther_shared.keys import Service, Topic
 from esther_shared.node import Node, ServiceSettings
-from esther_shared.runtime import run
+from esther_shared.runtime import exit_process, run
 
 
 class EchoSettings(ServiceSettings):
@@ -37,4 +37,4 @@ class EchoNode(Node):
 
 if __name__ == "__main__":
     settings = load_settings(EchoSettings, None, sys.argv[1:])
-    sys.exit(run(EchoNode, settings))
+    exit_process(run(EchoNode, settings))

@@ -1,6 +1,4 @@
-import sys
-
 from esther_arm_driver.node import ArmDriverNode
-from esther_shared.runtime import main
+from esther_shared.runtime import exit_process, main
 
-sys.exit(main(ArmDriverNode))
+exit_process(main(ArmDriverNode))

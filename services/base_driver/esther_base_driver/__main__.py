@@ -1,8 +1,6 @@
 """``python -m esther_base_driver --config FILE``."""
 
-import sys
-
 from esther_base_driver.node import BaseDriverNode
-from esther_shared.runtime import main
+from esther_shared.runtime import exit_process, main
 
-sys.exit(main(BaseDriverNode))
+exit_process(main(BaseDriverNode))

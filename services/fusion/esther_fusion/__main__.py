@@ -1,6 +1,4 @@
-import sys
-
 from esther_fusion.node import FusionNode
-from esther_shared.runtime import main
+from esther_shared.runtime import exit_process, main
 
-sys.exit(main(FusionNode))
+exit_process(main(FusionNode))

@@ -1,6 +1,4 @@
-import sys
-
-from esther_shared.runtime import main
+from esther_shared.runtime import exit_process, main
 from esther_strategizer.node import StrategizerNode
 
-sys.exit(main(StrategizerNode))
+exit_process(main(StrategizerNode))
