@@ -53,6 +53,10 @@ class DetectionSettings(BaseModel):
     max_moving_blobs: int = Field(default=8, ge=1, le=64, description="moving blobs per eye tested for orange")
     refine_margin_px: float = Field(default=3.0, ge=0.0, description="around a moving blob's window, full-res px")
     min_core_area_px: int = Field(default=2, ge=1, description="strictly orange moving pixels, full resolution")
+    # A blob must have raised R - B of a small pixel under it above the background this much: a far
+    # ball 7 % of a small pixel over the blue court raises it ~20 DN; a still cone a person walks
+    # past does not (its pixels get less orange). The small frame's noise in R - B is ~0.5 DN.
+    min_orange_gain_dn: float = Field(default=3.0, ge=0.0)
     max_candidates: int = Field(default=4, ge=1, le=16, description="blobs per eye tried for a stereo match")
     # How the right eye is searched. "epipolar": along the rectified rows of the left eye's moving
     # orange candidates (the disparities of depths from min_depth_m out), at full resolution; the
@@ -132,6 +136,10 @@ class ConsistencySettings(BaseModel):
     # After this long without a fix the previous one says nothing about the next.
     max_gap_s: float = Field(default=0.5, gt=0.0)
     reacquire_after: int = Field(default=3, ge=1, description="consecutive rejections that start a new track")
+    # A new track's fixes are published from the confirm_after-th consistent one on: a still orange
+    # thing that a passer-by uncovers for one frame (its pixels new to the background model) is
+    # not a ball; a ball in flight is lost for one frame (40 ms at 25 Hz) when first seen.
+    confirm_after: int = Field(default=2, ge=1)
 
 
 # ---------------------------------------------------------------------------------------------

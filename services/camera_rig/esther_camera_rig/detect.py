@@ -56,7 +56,7 @@ class Fix:
 @dataclass
 class FrameResult:
     fix: Fix | None
-    reason: str  # "ok", "no ball", "no stereo match", "outside court", "inconsistent"
+    reason: str  # "ok", "no ball", "no stereo match", "outside court", "inconsistent", "unconfirmed"
     rectify_ms: float = 0.0
     detect_ms: float = 0.0
     stereo_ms: float = 0.0
@@ -143,6 +143,7 @@ class EyeDetector:
         self._fmaps = rect.float_maps(eye)
         self.track = _Track()
         self.last_rectify_ms = 0.0
+        self._small_rb = np.zeros((self.small_size[1], self.small_size[0]), np.float32)
 
     def shrink(self, raw: Image) -> Image:
         """The raw frame at the background model's scale (area averaging)."""
@@ -194,20 +195,54 @@ class EyeDetector:
             return None
         return x0, y0, x1, y1
 
-    def _refine(self, raw: Image, fg: Image, win: tuple[int, int, int, int]) -> Blob | None:
-        """The moving orange blob of a rectified full-resolution window, to a sub-pixel centroid."""
+    def _refine(self, raw: Image, fg: Image, gain: Image, win: tuple[int, int, int, int]) -> Blob | None:
+        """The moving orange blob of a rectified full-resolution window, to a sub-pixel centroid.
+
+        The motion mask is coarse (a small pixel is 8x8 at HD, dilated): orange pixels next to
+        something moving, such as a still orange cone a person walks past, fall inside it. So the
+        blob must also account for a rise of R - B over MOG2's background image (``gain``) in a
+        small pixel under it: at least half of what its orange pixels would add there if they
+        were new, as a ball arriving does and a still cone (already in the background) does not."""
         x0, y0, x1, y1 = win
-        # The motion mask under each rectified pixel (the maps give its raw position).
-        mx = self._fmaps[0][y0:y1, x0:x1] * self.sx
-        my = self._fmaps[1][y0:y1, x0:x1] * self.sy
+        # The small pixel under each rectified pixel (the maps give its raw position; small pixel i
+        # spans raw pixels i/s - 0.5 .. (i+1)/s - 0.5 in pixel-centre coordinates).
+        mx = (self._fmaps[0][y0:y1, x0:x1] + 0.5) * self.sx - 0.5
+        my = (self._fmaps[1][y0:y1, x0:x1] + 0.5) * self.sy - 0.5
         moving = cv2.remap(fg, mx, my, cv2.INTER_NEAREST)
-        found = self.orange_blobs(raw, win, moving, 1)
+        jx = np.clip(np.rint(mx), 0, self.small_size[0] - 1).astype(np.int32)
+        jy = np.clip(np.rint(my), 0, self.small_size[1] - 1).astype(np.int32)
+        found = self.orange_blobs(raw, win, moving, 1, (gain, jy * self.small_size[0] + jx))
         return found[0] if found else None
 
+    def _explains_gain(self, roi: Image, ball: Image, gain: tuple[Image, Image]) -> bool:
+        """Whether a small pixel under the blob got at least half as much more orange as its
+        orange pixels, if new, would make it (and at least ``min_orange_gain_dn``)."""
+        rise_rb, index = gain
+        sel = ball > 0
+        j = index[sel]
+        rb = roi[:, :, 2][sel].astype(np.float64) - roi[:, :, 0][sel]
+        uj, inv = np.unique(j, return_inverse=True)
+        n = np.bincount(inv).astype(np.float64)
+        mean_rb = np.bincount(inv, weights=rb) / n
+        now_rb, rise = self._small_rb.ravel()[uj], rise_rb.ravel()[uj]
+        bg_rb = now_rb - rise
+        expected = n * self.sx * self.sy * (mean_rb - bg_rb)
+        return bool(np.any(rise >= np.maximum(self.s.min_orange_gain_dn, 0.5 * expected)))
+
+    def orange_gain(self, small: Image) -> Image:
+        """Per small pixel, how much more orange (R - B, DN) the frame is than the background model."""
+        now = small[:, :, 2].astype(np.float32) - small[:, :, 0]
+        self._small_rb = now
+        bg = self.mog2.getBackgroundImage()
+        if bg is None or bg.shape != small.shape:
+            return np.full(small.shape[:2], 255.0, np.float32)
+        return now - (bg[:, :, 2].astype(np.float32) - bg[:, :, 0])
+
     def orange_blobs(self, raw: Image, win: tuple[int, int, int, int], moving: Image | None,
-                     limit: int) -> list[Blob]:
+                     limit: int, gain: tuple[Image, Image] | None = None) -> list[Blob]:
         """Up to ``limit`` orange blobs (largest first) of a rectified full-resolution window, each
-        to a sub-pixel centroid; only pixels of ``moving`` count when it is given."""
+        to a sub-pixel centroid; only pixels of ``moving`` count when it is given, and only blobs
+        that explain the rise of orange under them (``gain``: per-pixel rise and small-pixel index)."""
         x0, y0, _, _ = win
         roi = self.rect.rectify_roi(self.eye, raw, win)
         hsv = cv2.cvtColor(roi, cv2.COLOR_BGR2HSV)
@@ -218,11 +253,13 @@ class EyeDetector:
         if n <= 1:
             return []
         loose: Image | None = None
-        out = []
-        for k in 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:limit]:
-            if stats[k, cv2.CC_STAT_AREA] < self.s.min_core_area_px:
+        out: list[Blob] = []
+        for k in 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:limit + 2]:
+            if stats[k, cv2.CC_STAT_AREA] < self.s.min_core_area_px or len(out) >= limit:
                 break
             ball = (labels == k).astype(np.uint8)
+            if gain is not None and not self._explains_gain(roi, ball, gain):
+                continue
             # Grow the core by the looser thresholds, but only within a few pixels of it: the shaded
             # limb counts, an orange-ish background next to the ball does not.
             if loose is None:
@@ -269,7 +306,7 @@ class EyeDetector:
         if pred is not None:
             rx, ry = self._raw_of(*pred)
             r = self.s.search_window_frac * self.size[0] * self.sx
-            px, py = rx * self.sx, ry * self.sy
+            px, py = (rx + 0.5) * self.sx - 0.5, (ry + 0.5) * self.sy - 0.5
             wx0, wy0 = max(0, int(px - r)), max(0, int(py - r))
             wx1, wy1 = min(sw, int(px + r) + 1), min(sh, int(py + r) + 1)
             found = self._blobs_in(fg, (wx0, wy0, wx1, wy1))
@@ -277,12 +314,13 @@ class EyeDetector:
             found = self._blobs_in(fg, (0, 0, sw, sh))
         blobs: list[Blob] = []
         roi_s = 0.0
+        gain = self.orange_gain(small) if found else None
         for _, bbox in found[: self.s.max_moving_blobs]:
             win = self._rect_window(bbox)
-            if win is None:
+            if win is None or gain is None:
                 continue
             r0 = time.perf_counter()
-            b = self._refine(raw, fg, win)
+            b = self._refine(raw, fg, gain, win)
             roi_s += time.perf_counter() - r0
             if b is not None:
                 blobs.append(b)
@@ -301,6 +339,7 @@ class _LastFix:
     covariance: NDArray[np.float64]
     t: float
     rejections: int = 0
+    run: int = 1  # consistent fixes in a row, this one included
 
 
 @dataclass
@@ -413,14 +452,24 @@ class StereoDetector:
                 self.right.track.update(b.x, b.y, stamp)
                 if not self.volume.contains(p_world):
                     res.reason = "outside court"
-                elif not self._consistent(p_world, cov, stamp):
-                    res.reason = "inconsistent"
-                    if self._last is not None:
-                        self._last.rejections += 1
                 else:
-                    res.reason = "ok"
-                    self._last = _LastFix(p_world, cov, stamp)
-                    fix = Fix(p_world, cov, a, b, Z, rect_ms, det_ms, 0.0, 0.0)
+                    last, c = self._last, self.consistency
+                    fresh = (last is None or not (0.0 < stamp - last.t <= c.max_gap_s)
+                             or last.rejections >= c.reacquire_after)
+                    if not fresh and last is not None and not self._consistent(p_world, cov, stamp):
+                        if last.run < c.confirm_after:  # an unconfirmed start: begin again from this one
+                            fresh = True
+                        else:
+                            res.reason = "inconsistent"
+                            last.rejections += 1
+                    if fresh or res.reason != "inconsistent":
+                        run = 1 if fresh or last is None else last.run + 1
+                        self._last = _LastFix(p_world, cov, stamp, run=run)
+                        if run >= c.confirm_after:
+                            res.reason = "ok"
+                            fix = Fix(p_world, cov, a, b, Z, rect_ms, det_ms, 0.0, 0.0)
+                        else:
+                            res.reason = "unconfirmed"
         t2 = time.perf_counter()
         res.stereo_ms = (t2 - t1) * 1e3
         res.total_ms = (t2 - t0) * 1e3
