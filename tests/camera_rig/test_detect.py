@@ -39,9 +39,6 @@ def test_moving_ball_found_with_subpixel_centroid_and_3d_position(conf_path: Pat
         if i < 5:
             assert res.fix is None and res.reason == "no ball"
             continue
-        if i == 5:  # a new track's first fix waits for a consistent second one
-            assert res.fix is None and res.reason == "unconfirmed"
-            continue
         assert res.fix is not None, (i, res.reason)
         pl, pr = drawer.project(ball, "left"), drawer.project(ball, "right")
         px_err += [res.fix.left.x - pl[0], res.fix.left.y - pl[1], res.fix.right.x - pr[0]]
@@ -148,17 +145,17 @@ def test_no_ball_on_an_empty_noisy_scene_with_a_moving_person(conf_path: Path, d
 
 
 def test_an_isolated_fix_is_not_published(conf_path: Path, drawer: Any) -> None:
-    """A moving orange thing seen for one frame at a time (a still cone a passer-by uncovers) never
-    starts a track; a second consistent fix does."""
-    det = make(conf_path, drawer)
+    """With confirm_after 2, a moving orange thing seen for one frame at a time (a still cone a
+    passer-by uncovers) never starts a track."""
+    from esther_camera_rig.config import ConsistencySettings
+
+    det = make(conf_path, drawer, consistency=ConsistencySettings(confirm_after=2))
     reasons = []
     for i in range(60):
         t = i / 30.0
         ball = [path(0.3)] if i % 20 == 5 else []  # one frame at a time, 0.67 s apart (max_gap_s 0.5)
         reasons.append(step(det, drawer, ball, t).reason)
     assert "ok" not in reasons and reasons.count("unconfirmed") >= 2
-    from esther_camera_rig.config import ConsistencySettings
-
-    det = make(conf_path, drawer, consistency=ConsistencySettings(confirm_after=1))
+    det = make(conf_path, drawer)  # the default publishes a new track's first fix
     reasons = [step(det, drawer, [path(0.3)] if i % 20 == 5 else [], i / 30.0).reason for i in range(60)]
     assert "ok" in reasons

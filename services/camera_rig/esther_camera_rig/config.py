@@ -136,10 +136,12 @@ class ConsistencySettings(BaseModel):
     # After this long without a fix the previous one says nothing about the next.
     max_gap_s: float = Field(default=0.5, gt=0.0)
     reacquire_after: int = Field(default=3, ge=1, description="consecutive rejections that start a new track")
-    # A new track's fixes are published from the confirm_after-th consistent one on: a still orange
-    # thing that a passer-by uncovers for one frame (its pixels new to the background model) is
-    # not a ball; a ball in flight is lost for one frame (40 ms at 25 Hz) when first seen.
-    confirm_after: int = Field(default=2, ge=1)
+    # A new track's fixes are published from the confirm_after-th consistent one on. 2 drops the
+    # single-frame fixes of a still orange cone a passer-by keeps uncovering (its pixels new to a
+    # background model the person has been part of: ~1 every 3 s with the sim camera's person
+    # and cone seen from rig1 at HD), at the cost of every flight's first frame (40 ms at 25 Hz,
+    # and the recall goal for balls >= 10 px); the fusion gates isolated fixes anyway, so 1.
+    confirm_after: int = Field(default=1, ge=1)
 
 
 # ---------------------------------------------------------------------------------------------
