@@ -60,6 +60,10 @@ class SimCameraSettings(BaseModel):
     exposure_ms: float = Field(default=2.0, gt=0.0, le=50.0)
     person: bool = False
     distractor: bool = False
+    # Tracing a rig's static hall takes seconds at HD (six rigs starting at once on two cores:
+    # ~30 s); kept here it loads in a fraction of that on the next run. None: $ESTHER_RENDER_CACHE
+    # if set, else traced every time.
+    render_cache: str | None = "~/.cache/esther/render"
 
 
 CameraSettings = Annotated[UvcCameraSettings | ReplayCameraSettings | SimCameraSettings, Field(discriminator="type")]

@@ -120,7 +120,8 @@ class SimCamera(StereoCamera):
     def connect(self) -> None:
         if self.renderer is None:
             # The node detects on a frame before it grabs the next: the renderer's own buffers do.
-            self.renderer = render.StereoRenderer(self.rig, self.resolution, seed=self.seed, reuse_frames=True)
+            self.renderer = render.StereoRenderer(self.rig, self.resolution, seed=self.seed, reuse_frames=True,
+                                                  cache_dir=self.settings.render_cache)
         self._connected = True
 
     def close(self) -> None:

@@ -459,16 +459,39 @@ def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _
     )
 
 
-_DISK_FIELDS = ("lit", "depth", "net_alpha", "net_depth", "net_lit")
+_DISK_FIELDS = ("lit", "depth", "net_alpha", "net_depth", "net_lit", "norm")
 CACHE_ENV = "ESTHER_RENDER_CACHE"  # a directory: traced static views are kept there across runs
 
 
-def _disk_path(key: str) -> Path | None:
-    root = os.environ.get(CACHE_ENV)
+DISK_CACHE_FILES = 12  # the newest traced views kept in a cache directory (HD: ~80 MB a rig)
+
+
+def _code_digest() -> str:
+    """The tracer's own source: a cached view made by other code is stale."""
+    h = hashlib.sha1()
+    for name in ("render.py", "render_scene.py", "render_box.py"):
+        try:
+            h.update((Path(__file__).parent / name).read_bytes())
+        except OSError:
+            h.update(name.encode())
+    return h.hexdigest()
+
+
+_CODE = _code_digest()
+
+
+def _disk_path(key: str, cache_dir: str | Path | None = None) -> Path | None:
+    root = str(cache_dir) if cache_dir is not None else os.environ.get(CACHE_ENV)
     if not root:
         return None
-    digest = hashlib.sha1(key.encode()).hexdigest()[:20]
-    return Path(root) / f"static-{digest}.npz"
+    digest = hashlib.sha1((key + _CODE).encode()).hexdigest()[:20]
+    return Path(root).expanduser() / f"static-{digest}.npz"
+
+
+def _prune(root: Path) -> None:
+    files = sorted(root.glob("static-*.npz"), key=lambda f: f.stat().st_mtime)
+    for f in files[:-DISK_CACHE_FILES]:
+        f.unlink(missing_ok=True)
 
 
 def _load_views(path: Path, cams: tuple[CameraModel, CameraModel], poses: tuple[Pose, Pose],
@@ -477,18 +500,15 @@ def _load_views(path: Path, cams: tuple[CameraModel, CameraModel], poses: tuple[
         with np.load(path) as z:
             out = []
             for e, (cam, pose) in enumerate(zip(cams, poses, strict=True)):
-                w, h = cam.size
-                uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-                norm = _Undistorter(cam)(np.stack([uu.ravel(), vv.ravel()], axis=1)).astype(np.float32)
                 f = {k: z[f"{k}{e}"] for k in _DISK_FIELDS}
-                out.append(_EyeView(cam=cam, pose=pose, norm=norm.reshape(h, w, 2),
-                                    illum=_illumination(cam, light), **f))
+                out.append(_EyeView(cam=cam, pose=pose, illum=_illumination(cam, light), **f))
             return out[0], out[1]
     except (OSError, KeyError, ValueError):
         return None  # missing, partial or stale: trace again
 
 
-def _static_views(rig: SimRig, resolution: str, options: SceneOptions) -> tuple[_EyeView, _EyeView]:
+def _static_views(rig: SimRig, resolution: str, options: SceneOptions,
+                  cache_dir: str | Path | None = None) -> tuple[_EyeView, _EyeView]:
     key = repr((rig, resolution, options))
     hit = _CACHE.get(key)
     if hit is not None:
@@ -496,7 +516,7 @@ def _static_views(rig: SimRig, resolution: str, options: SceneOptions) -> tuple[
         return hit
     cams = (rig.camera(resolution, "left"), rig.camera(resolution, "right"))
     poses = (rig.pose, rig.right_pose())
-    disk = _disk_path(key)
+    disk = _disk_path(key, cache_dir)
     views = _load_views(disk, cams, poses, rig.lighting) if disk is not None and disk.exists() else None
     if views is None:
         scene = Scene(options)
@@ -507,6 +527,7 @@ def _static_views(rig: SimRig, resolution: str, options: SceneOptions) -> tuple[
                 tmp = disk.with_suffix(f".{os.getpid()}.tmp.npz")
                 np.savez(tmp, **{f"{k}{e}": getattr(v, k) for e, v in enumerate(views) for k in _DISK_FIELDS})
                 tmp.replace(disk)
+                _prune(disk.parent)
             except OSError:
                 pass  # a cache that cannot be written only costs time
     _CACHE[key] = views
@@ -532,10 +553,13 @@ class StereoRenderer:
     renderer's own buffers (the static scene with one of its noise fields, kept once made) and
     is valid only until the next ``render`` call, which first puts back the pixels the last one
     composited: as a camera driver's ring of buffers, it saves a pass over the whole frame.
+    ``cache_dir`` (else ``$ESTHER_RENDER_CACHE``, else none) keeps the traced static views on disk
+    across runs, keyed by the rig, mode, scene and this tracer's source.
     """
 
     def __init__(self, rig: SimRig, resolution: str = "HD", seed: int = 0, scene: SceneOptions | None = None,
-                 *, noise: bool = True, lighting_jitter: float = 0.0, reuse_frames: bool = False) -> None:
+                 *, noise: bool = True, lighting_jitter: float = 0.0, reuse_frames: bool = False,
+                 cache_dir: str | Path | None = None) -> None:
         self.resolution = resolution.upper()
         self.width, self.height = resolution_size(self.resolution)
         self.rng = np.random.default_rng(seed)
@@ -548,7 +572,7 @@ class StereoRenderer:
         self.rig = rig
         self.scene = scene if scene is not None else SceneOptions()
         self.noise = noise
-        self.views = _static_views(rig, self.resolution, self.scene)
+        self.views = _static_views(rig, self.resolution, self.scene, cache_dir)
         lit = np.concatenate([v.lit for v in self.views], axis=1)
         if noise:
             lo, hi = NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN
