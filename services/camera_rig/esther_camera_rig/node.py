@@ -277,9 +277,12 @@ class CameraRigNode(Node):
             level = base.level
         exposure = self.camera.exposure_ms if self.camera is not None else None
         summary = f"{self.state}; {self.frames} frames, {self.published} detections, {self.reopens} reopens"
+        ball_frames = getattr(self.camera, "ball_frames", None)
+        if ball_frames:
+            summary += f", {ball_frames} with the ball in view"
         stale = getattr(self.camera, "stale_frames", None)
         if stale:
-            summary += f", {stale} frames with stale truth"
+            summary += f", {stale} with stale truth"
         return Health(
             stamp=self.ctx.clock.now(), service=self.ctx.service, instance=self.ctx.instance, level=level,
             summary=summary[:200], last_error=(self.last_error or base.last_error)[:500],

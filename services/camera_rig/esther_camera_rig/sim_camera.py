@@ -19,6 +19,7 @@ from collections import deque
 from pathlib import Path
 from typing import ClassVar, Literal
 
+import cv2
 import numpy as np
 
 from esther_camera_rig.camera import CameraError, StereoCamera, StereoFrame, split_side_by_side
@@ -63,6 +64,10 @@ class SimCamera(StereoCamera):
         # Frames exposed while the ball was in play but the newest truth was too old to say where
         # it was (the world's messages late on a loaded machine): rendered without the ball.
         self.stale_frames = 0
+        # Frames whose exposure saw the ball inside both eyes' images (statistics only: the
+        # detector never sees this; published detections / ball frames is the rig's recall).
+        self.ball_frames = 0
+        self._fov: list[tuple[float, float]] = []
         self._last_end = -float("inf")
         self._seq = 0
         self._conf_dir: tempfile.TemporaryDirectory[str] | None = None
@@ -127,6 +132,25 @@ class SimCamera(StereoCamera):
     def close(self) -> None:
         self._connected = False
 
+    def _in_both_eyes(self, p: np.ndarray, margin_px: float = 3.0) -> bool:
+        """Whether the ball's centre projects inside both images (``margin_px`` in), within the
+        lens's field of view (the distortion polynomial folds far-off points back into the image)."""
+        assert self.renderer is not None
+        if not self._fov:
+            for view in self.renderer.views:
+                w, h = view.cam.size
+                corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float).reshape(-1, 1, 2)
+                n = cv2.undistortPoints(corners, view.cam.K, view.cam.dist).reshape(-1, 2)
+                self._fov.append((float(np.abs(n[:, 0]).max()), float(np.abs(n[:, 1]).max())))
+        for view, (fx, fy) in zip(self.renderer.views, self._fov, strict=True):
+            pc = view.world_to_cam.apply(np.asarray(p, dtype=float))
+            if pc[2] <= 0.1 or abs(pc[0] / pc[2]) > fx or abs(pc[1] / pc[2]) > fy:
+                return False
+            px, _ = cv2.projectPoints(pc.reshape(1, 1, 3), np.zeros(3), np.zeros(3), view.cam.K, view.cam.dist)
+            if not self.renderer.in_image(px.reshape(2), margin_px):
+                return False
+        return True
+
     def grab(self, t_request: float | None = None) -> StereoFrame:
         """The frame exposed up to ``t_request``; its pixels are valid until the next grab (copy to keep)."""
         self._require()
@@ -144,6 +168,9 @@ class SimCamera(StereoCamera):
         self._last_end = t_end
         t_capture = t_end - exp_s / 2.0
         frame = self.renderer.render(t_capture, self.ball_at, exp_s, self.distractors)
+        p, visible = self.ball_at(t_capture)
+        if visible and self._in_both_eyes(p):
+            self.ball_frames += 1
         left, right = split_side_by_side(frame)
         self._seq += 1
         return StereoFrame(left, right, t_capture, self._seq, self.settings.exposure_ms)
