@@ -175,11 +175,14 @@ def test_in_the_swing_only_shoulder_pitch_is_retargeted_to_the_newly_known_heigh
     old = c.active
     assert old is not None and old.contact is not None
     old_knots, old_start, old_q2 = old.knots, old.start, float(old.contact.q_contact[SHOULDER_PITCH])
-    now = t_trig + 0.2  # after the bounce
+    now = t_trig + 0.2  # after the bounce; the chair has arrived where the plan put it
+    cx, cy, cyaw = old.contact.chair
+    c.on_base_state(s.BaseState(stamp=now, x=cx, y=cy, yaw=cyaw, v=0.0, omega=0.0, pose_covariance=I3,
+                                mode=s.RobotMode.AUTONOMOUS))
     vague = pred(now, z=1.25, t_cross=2.0).model_copy(
         update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.1**2))})
     assert c.on_prediction(vague, now).command is None  # 10 cm sigma: not chased
-    out = c.on_prediction(pred(now, z=1.25, t_cross=2.0), now)
+    out = c.on_prediction(pred(now, z=1.25, t_cross=1.97), now)  # lower, and 30 ms early
     assert out.command is not None and out.plan is not None
     assert out.plan.status == s.PlanStatus.TRIGGERED and "swing corrected" in out.plan.reason
     k = wam.Knots(np.array([p.t for p in out.command.points]), np.array([p.q for p in out.command.points]),
@@ -197,7 +200,21 @@ def test_in_the_swing_only_shoulder_pitch_is_retargeted_to_the_newly_known_heigh
         assert np.allclose(a[others], b[others], atol=1e-9)
     # it starts where the running trajectory is at its start (the driver's continuity check)
     assert np.allclose(k.q[0], old_knots.evaluate(start - old_start)[0], atol=1e-9)
-    # the new height is what a racket at the new joint angles reaches
-    face = wam.face_from_tool(wam.frames(np.asarray(out.plan.q_contact))[-1])
-    chair = wam.chair_pose(*c.active.contact.chair) @ wam.MOUNT
-    assert float(face.transformed(chair).centre[2]) == pytest.approx(out.plan.contact_point[2], abs=0.03)
+    # the racket's centre now passes through the predicted ball (at their meeting, not at t_c)
+    world = wam.chair_pose(c.base.x, c.base.y, c.base.yaw) @ wam.MOUNT
+    P, V = np.array([0.0, -1.1, 1.25]), np.array([-7.0, 0.1, -1.0])
+
+    def miss(kn: wam.Knots, t0: float, t: float) -> tuple[float, float]:
+        """(distance of the ball from the face plane, its offset across the face), m."""
+        f = wam.face_from_tool(wam.frames(kn.evaluate(t - t0)[0])[-1]).transformed(world)
+        d = P + V * (t - 1.97) + 0.5 * np.array([0.0, 0.0, -9.81]) * (t - 1.97) ** 2 - f.centre
+        return float(d @ f.normal), float(d @ f.width_axis)
+
+    ts = np.linspace(t_c - 0.06, t_c + 0.02, 1601)
+    for kn, t0, most in ((k, start, 0.01), (old_knots, old_start, None)):
+        t_meet = min(ts, key=lambda t: abs(miss(kn, t0, t)[0]))
+        across = abs(miss(kn, t0, t_meet)[1])
+        if most is not None:  # corrected: the ball meets the face on its centre line
+            assert t_meet < t_c - 0.01 and across < most
+        else:  # uncorrected: a ball early by 30 ms would have met the racket's edge
+            assert across > 0.05

@@ -29,7 +29,6 @@ from esther_shared.geometry import F64, rot_z
 from esther_strategizer.intercept import (
     Contact,
     InterceptConfig,
-    ball_at_x,
     centre_in_chair,
     plan_contact,
     shoulder_pitch_range,
@@ -374,48 +373,75 @@ class StrategizerCore:
                 chair=[round(float(x), 3) for x in c.chair], palm_yaw=round(float(c.q_contact[6]), 3))
 
     def _correct_height(self, now: float, msg: s.BallPrediction, a: Active, out: Outputs) -> None:
-        """Retarget shoulder pitch in the swing so the racket meets the newly predicted height.
+        """Retarget shoulder pitch in the swing so the racket meets the ball where their paths cross.
 
-        The racket's contact place (x, y) and time are committed; the ball reaches that x at
-        ``t_ball``, where it will be at height z. Shoulder pitch moves at ``v_c`` through contact, so
-        its contact value becomes the one reaching z's pitch at ``t_ball``.
+        The swing's timing is committed, the ball's is not: a ball early by 30 ms meets a racket that
+        is still ~10 cm lower (shoulder rising at ~2.8 m/s, ball falling). So the meeting is found on
+        the committed racket path (forward kinematics of the running trajectory, from the chair where
+        the base says it is) and the ball's predicted path: the time the ball reaches the face's
+        plane. The racket centre's miss there is then removed with shoulder pitch (least squares on
+        its column of the Jacobian), which moves the racket at that time by the same angle as at
+        contact while the shoulder cruises.
         """
         c = a.contact
         assert c is not None
         if math.sqrt(max(msg.covariance[2][2], 0.0)) > self.cfg.swing_max_height_std_m:
             return
-        ic = self.cfg.intercept
-        p, _, t_ball = ball_at_x(np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross, float(c.point[0]))
-        q2_ball, why = solve_shoulder_pitch(float(p[2]), self.shape, ic)
-        if q2_ball is None:
-            out.log("swing not corrected", plan_id=a.plan_id, reason=why)
-            return
+        base = self.base
+        chair = (base.x, base.y, base.yaw) if base is not None else c.chair
+        world = wam.chair_pose(*chair) @ wam.MOUNT
+        P0, V0, tc0 = np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross
+        G = np.array([0.0, 0.0, -9.81])
+
+        def ball(t: float) -> F64:
+            d = t - tc0
+            return P0 + V0 * d + 0.5 * G * d * d
+
+        q2c = float(c.q_contact[SHOULDER_PITCH])
         v_c = float(joint_velocity_at_contact(self.shape)[SHOULDER_PITCH])
-        lo, hi = shoulder_pitch_range(self.shape, ic)
-        q2 = min(max(q2_ball - v_c * (t_ball - c.t_contact), lo), hi)
-        if abs(q2 - c.q_contact[SHOULDER_PITCH]) < self.cfg.height_min_change_rad:
+        knots, start = a.knots, a.start
+
+        def face(t: float, dq2: float) -> wam.RacketFace:
+            q = knots.evaluate(t - start)[0]
+            q[SHOULDER_PITCH] = q2c + dq2 + v_c * (t - c.t_contact)  # the retargeted cruise
+            return wam.face_from_tool(wam.frames(q)[-1]).transformed(world)
+
+        dq2, t_m = 0.0, c.t_contact
+        for _ in range(3):
+            # meeting time: the ball's centre in the face's plane (secant on the signed distance)
+            ta, tb = t_m - 0.01, t_m + 0.01
+            fa, fb = (float((ball(x) - face(x, dq2).centre) @ face(x, dq2).normal) for x in (ta, tb))
+            if abs(fb - fa) < 1e-9:
+                break
+            t_m = min(max(ta - fa * (tb - ta) / (fb - fa), c.t_contact - 0.05), c.t_contact + 0.05)
+            f0 = face(t_m, dq2)
+            miss = ball(t_m) - f0.centre
+            J2 = (face(t_m, dq2 + 1e-4).centre - f0.centre) / 1e-4
+            dq2 += float(J2 @ miss) / float(J2 @ J2)
+        lo, hi = shoulder_pitch_range(self.shape, self.cfg.intercept)
+        q2 = min(max(q2c + dq2, lo), hi)
+        if abs(q2 - q2c) < self.cfg.height_min_change_rad:
             return
         t_s = now + self.cfg.command_lead_s
-        knots = retarget_joint(a.knots, a.start, t_s, SHOULDER_PITCH, q_c=q2, t_c=c.t_contact, shape=self.shape)
-        why = "no feasible retarget" if knots is None else wam.check_knots(knots)
-        if knots is None or why:
+        new = retarget_joint(knots, start, t_s, SHOULDER_PITCH, q_c=q2, t_c=c.t_contact, shape=self.shape)
+        why = "no feasible retarget" if new is None else wam.check_knots(new)
+        if new is None or why:
             out.log("swing not corrected", plan_id=a.plan_id, reason=why, q2=round(q2, 4))
             return
         q_c = c.q_contact.copy()
         q_c[SHOULDER_PITCH] = q2
-        point = c.point.copy()
-        point[2] = float(p[2])
+        meet = ball(t_m)
         self.plan_counter += 1
         old = c
-        a.plan_id, a.start, a.knots = self.plan_counter, t_s, knots
-        a.contact = Contact(True, "", point, c.t_contact, q_c, c.chair, c.racket_velocity, c.ball_velocity)
-        a.t_end = t_s + knots.duration
-        out.command = _command(now, self.plan_counter, t_s, knots)
-        reason = (f"swing corrected: height {(point[2] - old.point[2]) * 100:+.1f} cm, ball "
-                  f"{(t_ball - c.t_contact) * 1e3:+.0f} ms from the planned contact")
+        a.plan_id, a.start, a.knots = self.plan_counter, t_s, new
+        a.contact = Contact(True, "", meet, c.t_contact, q_c, c.chair, c.racket_velocity, c.ball_velocity)
+        a.t_end = t_s + new.duration
+        out.command = _command(now, self.plan_counter, t_s, new)
+        reason = (f"swing corrected: meets the ball {(t_m - c.t_contact) * 1e3:+.0f} ms from the planned contact, "
+                  f"{(meet[2] - old.point[2]) * 100:+.1f} cm in height")
         out.plan = self._plan_msg(now, a, s.PlanStatus.TRIGGERED, reason)
-        out.log("swing corrected", plan_id=a.plan_id, q2=round(q2, 4), height=round(float(point[2]), 4),
-                ball_dt_ms=round((t_ball - c.t_contact) * 1e3, 1))
+        out.log("swing corrected", plan_id=a.plan_id, q2=round(q2, 4), meet=[round(float(x), 3) for x in meet],
+                meet_dt_ms=round((t_m - c.t_contact) * 1e3, 1))
 
     def _plan_msg(self, now: float, a: Active, status: s.PlanStatus, reason: str) -> s.StrokePlan:
         c = a.contact
