@@ -15,6 +15,8 @@ is: a relative measurement).
   accelerations, not speeds, keeps the detector independent of the filter's own state, so a slow
   slip cannot drag the filter along and then hide.
 - LiDAR odometry (20 Hz) measures the displacement since the previous scan.
+- Map-based LiDAR localization (map_loc.py, 20 Hz) measures the pose itself (``pose_fix``): the
+  drift of the others stays bounded.
 
 Pure: every method takes the measurement's time; nothing reads a clock.
 """
@@ -62,6 +64,8 @@ class EkfParams:
     lidar_pos_noise_m: float = 0.005
     lidar_yaw_noise_rad: float = 0.003
     lidar_gate_chi2: float = 16.3  # 3 degrees of freedom, 99.9%
+    # Absolute pose fixes (map-based LiDAR localization): 3 degrees of freedom, 99.99%.
+    pose_fix_gate_chi2: float = 21.1
 
 
 class BaseEkf:
@@ -85,6 +89,9 @@ class BaseEkf:
         self.has_clone = False
         self.lidar_updates = 0
         self.lidar_rejected = 0
+        self.fix_updates = 0
+        self.fix_rejected = 0
+        self.last_fix_chi2 = math.nan
 
     # --- prediction
     def predict(self, t: float) -> None:
@@ -209,6 +216,28 @@ class BaseEkf:
                 self._update(z, h, H, R, angle_rows=(2,))
                 self.lidar_updates += 1
         self.clone()
+
+    def pose_fix(self, t: float, x: float, y: float, yaw: float, R: np.ndarray) -> bool:
+        """Fuse an absolute pose (map-based LiDAR localization) with its covariance ``R`` (3x3).
+
+        Chi-square gated against the filter's prediction: a fix the filter cannot have produced
+        (a registration to the wrong wall, a wrong initial pose) is refused, counted, not fused.
+        """
+        self.predict(t)
+        H = np.zeros((3, N))
+        H[0, IX] = H[1, IY] = H[2, IYAW] = 1.0
+        z = np.array([x, y, yaw])
+        h = self.x[[IX, IY, IYAW]].copy()
+        innov = z - h
+        innov[2] = wrap(float(innov[2]))
+        S = H @ self.P @ H.T + R
+        self.last_fix_chi2 = float(innov @ np.linalg.solve(S, innov))
+        if self.last_fix_chi2 > self.p.pose_fix_gate_chi2:
+            self.fix_rejected += 1
+            return False
+        self._update(z, h, H, R, angle_rows=(2,))
+        self.fix_updates += 1
+        return True
 
     # --- output
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,15 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from esther_base_driver.link import LinkError, McuLink, SerialLinkSettings
-from esther_base_driver.localization import BaseEkf, EkfParams, WheelOdometry
+from esther_base_driver.localization import IV, IW, BaseEkf, EkfParams, WheelOdometry
+from esther_base_driver.map_loc import (
+    Footprints,
+    MapLocalizer,
+    MapLocParams,
+    PoseFix,
+    load_hall_map,
+    packaged_map_path,
+)
 from esther_base_driver.planner import Goal, Limits, Planner
 from esther_base_driver.protocol import Fault, McuMode, McuStatus, WheelCommand, fault_names
 from esther_base_driver.safety import (
@@ -50,6 +58,16 @@ class LidarSettings(BaseModel):
     odometry: bool = False
     # kiss-icp's map voxel: half a metre suits a hall's walls, nets and posts.
     odometry_voxel_m: float = Field(default=0.5, gt=0.0)
+    # Map-based localization (map_loc.py): each scan registered to the hall's map is fused as an
+    # absolute pose, so the wheel + IMU drift stays bounded (without it the pose drifts ~8 cm over
+    # 25 court-8m trials). On whenever scans arrive.
+    localization: bool = True
+    # The surveyed hall (esther-hall-map format); default: the packaged indoor court.
+    map_file: Path = Field(default_factory=packaged_map_path)
+    # Returns registered per scan (of ~6600): 600 fix the pose to ~1-2 mm; the cost is per point.
+    localization_points: int = Field(default=600, ge=50)
+    # A scan older than this on arrival is not registered (its deskew would extrapolate too far).
+    localization_max_age_ms: float = Field(default=200.0, gt=0.0)
 
 
 class BaseDriverSettings(ServiceSettings):
@@ -114,6 +132,8 @@ class BaseDriverNode(Node):
         self.obstacles = ObstacleFilter(ls.mount_xyz, ls.mount_yaw, ls.min_height_m, ls.max_height_m,
                                         ls.min_range_m, ls.max_range_m, ls.cell_m, ls.min_points_per_cell)
         now = ctx.clock.now()
+        # LiDAR odometry's displacements need the wheels' scale estimated; the map's absolute fixes
+        # bound the pose without it (and a driver that never gets a scan keeps the plain filter).
         lidar_fused = st.lidar.enabled and st.lidar.odometry
         self.ekf_params = EkfParams(wheel_scale_sigma=0.02, wheel_scale_walk=1e-4) if lidar_fused else EkfParams()
         self.ekf = BaseEkf(self.ekf_params, (st.initial_x, st.initial_y, st.initial_yaw), now)
@@ -135,6 +155,10 @@ class BaseDriverNode(Node):
         self.link: McuLink | None = None
         self.rejected_goals = 0
         self.lidar_odom = None
+        self.map_loc: MapLocalizer | None = None
+        if ls.enabled and ls.localization:
+            self.map_loc = MapLocalizer(Footprints.from_map(load_hall_map(ls.map_file)), ls.mount_xyz, ls.mount_yaw,
+                                        MapLocParams(max_points=ls.localization_points))
         if ls.enabled and ls.odometry:
             try:
                 from esther_base_driver.lidar_odom import LidarOdometry
@@ -209,6 +233,8 @@ class BaseDriverNode(Node):
         except ValueError as exc:
             self.ctx.log.warning("lidar scan refused: %s", exc)
             return
+        if self.map_loc is not None:
+            self._localize(pts, msg)
         self.obstacles.update(pts, self.ekf.pose)
         if self.lidar_odom is None:
             return
@@ -222,6 +248,24 @@ class BaseDriverNode(Node):
             self.ekf.clone()
         else:
             self.ekf.lidar_delta(max(self.ctx.clock.now(), self.ekf.t), delta.dx, delta.dy, delta.dyaw)
+
+    def _localize(self, pts: np.ndarray, msg: s.LidarScan) -> None:
+        """Register the scan to the map from the filter's pose at the scan's end; fuse the fix."""
+        assert self.map_loc is not None
+        t = max(self.ctx.clock.now(), self.ekf.t)
+        if (t - msg.stamp - msg.duration_s) * 1e3 > self.st.lidar.localization_max_age_ms:
+            self.map_loc.refused["stale"] += 1
+            return
+        self.ekf.predict(t)
+        x = self.ekf.x
+        try:
+            fix = self.map_loc.register(pts, msg.stamp, msg.duration_s, t, self.ekf.pose, float(x[IV]), float(x[IW]))
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+            self.map_loc.refused["error"] += 1
+            self.ctx.log.warning("map localization failed on a scan: %s", exc)
+            return
+        if isinstance(fix, PoseFix) and not self.ekf.pose_fix(t, fix.x, fix.y, fix.yaw, fix.covariance):
+            self.map_loc.refused["gate"] += 1  # fits the map, but not where the filter can be
 
     def on_estop(self, msg: s.EStop, key: str) -> None:
         if msg.engaged:
@@ -447,6 +491,10 @@ class BaseDriverNode(Node):
         summary = f"mode {self.mode.value}"
         if c is not None:
             summary += f"; link ok {c.ok}, rejected {c.rejected()}, lost {c.lost}"
+        if self.map_loc is not None:
+            ml = self.map_loc
+            refused = ", ".join(f"{k} {v}" for k, v in sorted(ml.refused.items())) or "none"
+            summary += f"; map fixes {self.ekf.fix_updates}, refused: {refused}"
         level = h.level
         if not self._link_alive(now):
             level = s.HealthLevel.ERROR

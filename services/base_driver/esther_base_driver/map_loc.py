@@ -1,0 +1,392 @@
+"""Map-based LiDAR localization: a scan registered to the hall's map, as an absolute pose.
+
+The hall's static surfaces (walls, fences, the net, its posts, furniture) are vertical, so a
+return from any of them projects to the floor plane onto the surface's footprint: a line segment
+(panels, the sides of boxes) or a circle (posts). One revolution becomes a 2D point set in the
+base frame at the reference time (deskewed with the filter's speed and yaw rate: each point's
+firing time follows from its azimuth), and point-to-line ICP from the filter's predicted pose
+finds the pose that lays the points on the map:
+
+- association: each point to the nearest footprint whose height range holds the point's height,
+  within a gate that shrinks over the iterations (a person, a ball machine or a bag is far from
+  every footprint and drops out);
+- Gauss-Newton on the signed point-to-line (point-to-circle) distances, Huber weights;
+- covariance: the inverse of the fit's Hessian scaled by its weighted residual variance, inflated
+  for the correlation of neighbouring returns (a wall is one surface, not independent points) and
+  floored by what the map itself is worth (a surveyed hall: millimetres);
+- refusal: too few points near the map, too small a share of them, a large residual, or a
+  direction the points do not constrain. A refused scan is counted with its reason, never fused.
+
+Pure: no clock, no bus; the node passes the filter's pose and the scan's times.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from esther_shared.config import ConfigError, read_mapping
+
+F64 = NDArray[np.float64]
+
+
+# ---------------------------------------------------------------------------------------------
+# The map
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class MapPanel(_Strict):
+    name: str
+    kind: str
+    a: tuple[float, float]
+    b: tuple[float, float]
+    bottom_m: tuple[float, float] = (0.0, 0.0)
+    top_m: tuple[float, float]
+    hit_probability: float = Field(default=1.0, ge=0.0, le=1.0)
+
+
+class MapCylinder(_Strict):
+    name: str
+    kind: str
+    centre: tuple[float, float]
+    radius_m: float = Field(gt=0.0)
+    bottom_m: float = 0.0
+    top_m: float
+
+
+class MapBox(_Strict):
+    name: str
+    kind: str
+    min: tuple[float, float, float]
+    max: tuple[float, float, float]
+
+
+class HallMapFile(_Strict):
+    """A hall map file (``format: esther-hall-map``, version 1: see maps/indoor-court.yaml)."""
+
+    format: str = Field(pattern="^esther-hall-map$")
+    version: int = Field(ge=1, le=1)
+    name: str
+    floor_z_m: float = 0.0
+    panels: tuple[MapPanel, ...] = ()
+    cylinders: tuple[MapCylinder, ...] = ()
+    boxes: tuple[MapBox, ...] = ()
+
+
+def packaged_map_path(name: str = "indoor-court") -> Path:
+    """The base driver's own copy of a measured hall (esther_base_driver/maps/NAME.yaml)."""
+    return Path(__file__).with_name("maps") / f"{name}.yaml"
+
+
+def load_hall_map(path: Path) -> HallMapFile:
+    data = read_mapping(path)
+    try:
+        return HallMapFile.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors(include_url=False)[0]
+        loc = ".".join(str(p) for p in err.get("loc", ())) or "<map>"
+        raise ConfigError(str(path), loc, err.get("msg", "invalid")) from None
+
+
+@dataclass(frozen=True)
+class Footprints:
+    """The map in the floor plane: segments a -> b with a height range, circles with one."""
+
+    seg_a: F64  # (S, 2)
+    seg_b: F64
+    seg_z: F64  # (S, 2): lowest bottom, highest top
+    circ_c: F64  # (C, 2)
+    circ_r: F64  # (C,)
+    circ_z: F64  # (C, 2)
+    floor_z_m: float = 0.0
+
+    @classmethod
+    def from_map(cls, hall: HallMapFile) -> Footprints:
+        a: list[tuple[float, float]] = []
+        b: list[tuple[float, float]] = []
+        z: list[tuple[float, float]] = []
+        for p in hall.panels:
+            a.append(p.a)
+            b.append(p.b)
+            z.append((min(p.bottom_m), max(p.top_m)))
+        for bx in hall.boxes:
+            (x0, y0, z0), (x1, y1, z1) = bx.min, bx.max
+            corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+            for i in range(4):
+                a.append(corners[i])
+                b.append(corners[(i + 1) % 4])
+                z.append((z0, z1))
+        return cls(np.array(a, dtype=float).reshape(-1, 2), np.array(b, dtype=float).reshape(-1, 2),
+                   np.array(z, dtype=float).reshape(-1, 2),
+                   np.array([c.centre for c in hall.cylinders], dtype=float).reshape(-1, 2),
+                   np.array([c.radius_m for c in hall.cylinders], dtype=float),
+                   np.array([(c.bottom_m, c.top_m) for c in hall.cylinders], dtype=float).reshape(-1, 2),
+                   hall.floor_z_m)
+
+
+@dataclass(frozen=True)
+class NearestGrid:
+    """For each cell of the floor (``cell_m``), the footprint nearest its centre; per footprint its
+    geometry as the association needs it (an anchor point, a normal and a length for segments, a
+    radius for circles, a height range). Built once: association is then a lookup per point."""
+
+    x0: float
+    y0: float
+    cell_m: float
+    nearest: NDArray[np.intp]  # (nx, ny)
+    is_segment: NDArray[np.bool_]
+    anchor: F64  # (K, 2): a segment's start, a circle's centre
+    normal: F64  # (K, 2): a segment's unit normal (the tangent is (-ny, nx))
+    length: F64
+    radius: F64
+    z_lo: F64
+    z_hi: F64
+
+    @classmethod
+    def build(cls, fp: Footprints, *, cell_m: float = 0.1, margin_m: float = 2.0, height_slack_m: float = 0.1
+              ) -> NearestGrid:
+        ns, nc = len(fp.seg_a), len(fp.circ_c)
+        if ns + nc == 0:
+            raise ValueError("the map has no surfaces to localize against")
+        e = fp.seg_b - fp.seg_a
+        length = np.hypot(e[:, 0], e[:, 1])
+        if (length <= 1e-9).any():
+            raise ValueError("the map has a segment of zero length")
+        tangent = e / length[:, None]
+        normal = np.column_stack((tangent[:, 1], -tangent[:, 0]))
+        pts = np.concatenate((fp.seg_a, fp.seg_b, fp.circ_c + fp.circ_r[:, None], fp.circ_c - fp.circ_r[:, None]))
+        lo, hi = pts.min(axis=0) - margin_m, pts.max(axis=0) + margin_m
+        shape = np.ceil((hi - lo) / cell_m).astype(int)
+        cx = lo[0] + (np.arange(shape[0]) + 0.5) * cell_m
+        cy = lo[1] + (np.arange(shape[1]) + 0.5) * cell_m
+        X, Y = np.meshgrid(cx, cy, indexing="ij")
+        best = np.full(X.shape, np.inf)
+        nearest = np.zeros(X.shape, dtype=np.intp)
+        for i in range(ns):
+            dx, dy = X - fp.seg_a[i, 0], Y - fp.seg_a[i, 1]
+            u = np.clip(dx * tangent[i, 0] + dy * tangent[i, 1], 0.0, length[i])
+            d = np.hypot(dx - u * tangent[i, 0], dy - u * tangent[i, 1])
+            closer = d < best
+            best[closer], nearest[closer] = d[closer], i
+        for j in range(nc):
+            d = np.abs(np.hypot(X - fp.circ_c[j, 0], Y - fp.circ_c[j, 1]) - fp.circ_r[j])
+            closer = d < best
+            best[closer], nearest[closer] = d[closer], ns + j
+        z = np.concatenate((fp.seg_z, fp.circ_z))
+        return cls(float(lo[0]), float(lo[1]), cell_m, nearest,
+                   np.concatenate((np.ones(ns, bool), np.zeros(nc, bool))),
+                   np.concatenate((fp.seg_a, fp.circ_c)), np.concatenate((normal, np.zeros((nc, 2)))),
+                   np.concatenate((length, np.zeros(nc))), np.concatenate((np.zeros(ns), fp.circ_r)),
+                   z[:, 0] - height_slack_m, z[:, 1] + height_slack_m)
+
+
+_GRIDS: dict[bytes, NearestGrid] = {}
+
+
+def _grid_for(fp: Footprints) -> NearestGrid:
+    """One grid per map geometry (a node restart, or a test's tenth node, does not rebuild it)."""
+    key = b"".join(np.ascontiguousarray(a).tobytes() for a in
+                   (fp.seg_a, fp.seg_b, fp.seg_z, fp.circ_c, fp.circ_r, fp.circ_z))
+    grid = _GRIDS.get(key)
+    if grid is None:
+        if len(_GRIDS) >= 8:
+            _GRIDS.clear()
+        grid = _GRIDS[key] = NearestGrid.build(fp)
+    return grid
+
+
+# ---------------------------------------------------------------------------------------------
+# Registration
+
+
+@dataclass(frozen=True)
+class MapLocParams:
+    # Returns used: above the floor's returns (and the court's lines, kerbs, a ball at rest) and
+    # outside the chair, the arm and the racket.
+    min_height_m: float = 0.3
+    min_range_m: float = 0.7
+    max_range_m: float = 40.0
+    # Points kept per scan (evenly over the revolution): ~6600 returns a scan; 1200 fix the pose to
+    # a millimetre and cost a fifth.
+    max_points: int = 1200
+    iterations: int = 8
+    # Association gate, shrinking from the first to the last iteration: the first admits the
+    # filter's worst plausible error, the last only what range noise and deskewing leave.
+    gate_start_m: float = 0.5
+    gate_end_m: float = 0.15
+    huber_m: float = 0.05  # ~1.5 range-noise sigmas of a Puck (3 cm)
+    # Refusal: fewer inliers, a smaller share of the usable points near the map, or a larger RMS.
+    min_inliers: int = 150
+    min_inlier_fraction: float = 0.5
+    max_rms_m: float = 0.06
+    # A direction the points constrain to worse than this (one wall seen) is not a fix.
+    max_sigma_m: float = 0.05
+    max_sigma_rad: float = 0.02
+    # The Hessian's covariance (residual variance over the Hessian) is honest for independent range
+    # noise: in the simulated hall its NEES averages 3.0 (3 degrees of freedom) over random poses
+    # and speeds. Real returns off one surface share its errors (its flatness, the map's survey,
+    # the deskew): the covariance is doubled and floored by what a surveyed map is worth.
+    covariance_inflation: float = 2.0
+    floor_sigma_m: float = 0.002
+    floor_sigma_rad: float = 0.0005
+
+
+@dataclass(frozen=True)
+class PoseFix:
+    t: float
+    x: float
+    y: float
+    yaw: float
+    covariance: F64  # (3, 3): x, y, yaw
+    inliers: int
+    inlier_fraction: float
+    rms_m: float
+    iterations: int
+
+
+@dataclass(frozen=True)
+class Refusal:
+    reason: str
+    detail: str = ""
+
+
+@dataclass
+class MapLocalizer:
+    footprints: Footprints
+    mount_xyz: tuple[float, float, float]
+    mount_yaw: float
+    params: MapLocParams = field(default_factory=MapLocParams)
+    refused: Counter[str] = field(default_factory=Counter)
+    fixes: int = 0
+    grid: NearestGrid = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.grid = _grid_for(self.footprints)
+
+    def base_points(self, pts: F64, stamp: float, duration_s: float, t_ref: float, v: float,  # noqa: PLR0917
+                    omega: float) -> tuple[F64, F64]:
+        """Usable returns as (x, y) in the base frame at ``t_ref`` and their heights above the floor.
+
+        The sensor turns counter-clockwise from its +x axis: a return's firing time is
+        ``stamp + duration_s * azimuth / 2 pi``; the base moved from there to ``t_ref`` at (v, omega).
+        """
+        p = self.params
+        if pts.size == 0:
+            return np.zeros((0, 2)), np.zeros(0)
+        mx, my, mz = self.mount_xyz
+        bz = mz + pts[:, 2] - self.footprints.floor_z_m
+        rng2 = pts[:, 0] * pts[:, 0] + pts[:, 1] * pts[:, 1]  # about the sensor's axis
+        keep = (bz >= p.min_height_m) & (rng2 >= p.min_range_m ** 2) & (rng2 <= p.max_range_m ** 2)
+        idx = np.flatnonzero(keep)
+        if len(idx) > p.max_points:
+            idx = idx[np.linspace(0, len(idx) - 1, p.max_points).astype(np.intp)]
+        sx, sy, bz = pts[idx, 0], pts[idx, 1], bz[idx]
+        az = np.mod(np.arctan2(sy, sx), 2.0 * math.pi)
+        c, s = math.cos(self.mount_yaw), math.sin(self.mount_yaw)
+        bx, by = mx + c * sx - s * sy, my + s * sx + c * sy
+        # the base's pose at each firing time in the base frame at t_ref (unicycle, second order)
+        dt = stamp + duration_s * az / (2.0 * math.pi) - t_ref
+        th = omega * dt
+        ox, oy = v * dt * np.cos(0.5 * th), v * dt * np.sin(0.5 * th)
+        ct, st = np.cos(th), np.sin(th)
+        return np.column_stack((ox + ct * bx - st * by, oy + st * bx + ct * by)), bz
+
+    def _associate(self, w: F64, z: F64, gate: float) -> tuple[F64, F64, NDArray[np.bool_]]:
+        """Signed residual and unit normal of each world point to its nearest footprint; in-gate mask
+        (the footprint's height range must hold the point's height)."""
+        g = self.grid
+        ix = np.floor((w[:, 0] - g.x0) / g.cell_m).astype(np.intp)
+        iy = np.floor((w[:, 1] - g.y0) / g.cell_m).astype(np.intp)
+        inside = (ix >= 0) & (ix < g.nearest.shape[0]) & (iy >= 0) & (iy < g.nearest.shape[1])
+        k = np.where(inside, g.nearest[np.clip(ix, 0, g.nearest.shape[0] - 1), np.clip(iy, 0, g.nearest.shape[1] - 1)],
+                     0)
+        px, py = w[:, 0] - g.anchor[k, 0], w[:, 1] - g.anchor[k, 1]
+        is_seg = g.is_segment[k]
+        # segments: signed distance to the line, and how far the point lies beyond an end
+        nx, ny = g.normal[k, 0], g.normal[k, 1]
+        along = py * nx - px * ny  # the tangent is (-ny, nx)
+        over = np.maximum(0.0, np.maximum(-along, along - g.length[k]))
+        r_seg = nx * px + ny * py
+        # circles: distance to the rim along the radius
+        rho = np.maximum(np.hypot(px, py), 1e-9)
+        res = np.where(is_seg, r_seg, rho - g.radius[k])
+        nrm = np.where(is_seg[:, None], np.column_stack((nx, ny)), np.column_stack((px / rho, py / rho)))
+        dist = np.where(is_seg, np.hypot(r_seg, over), np.abs(res))
+        ok = inside & (dist <= gate) & (z >= g.z_lo[k]) & (z <= g.z_hi[k])
+        return res, nrm, ok
+
+    def register(self, pts: F64, stamp: float, duration_s: float, t_ref: float,  # noqa: PLR0917
+                 pose: tuple[float, float, float], v: float, omega: float) -> PoseFix | Refusal:
+        """The base's pose at ``t_ref`` from one revolution (sensor frame), starting from ``pose``."""
+        out = self._register(pts, stamp, duration_s, t_ref, pose, v, omega)
+        if isinstance(out, Refusal):
+            self.refused[out.reason] += 1
+        else:
+            self.fixes += 1
+        return out
+
+    def _register(self, pts: F64, stamp: float, duration_s: float, t_ref: float,  # noqa: PLR0917
+                  pose: tuple[float, float, float], v: float, omega: float) -> PoseFix | Refusal:
+        p = self.params
+        q, z = self.base_points(pts, stamp, duration_s, t_ref, v, omega)
+        if len(q) < p.min_inliers:
+            return Refusal("too_few_points", f"{len(q)} usable returns")
+        x, y, yaw = pose
+        its = max(1, p.iterations)
+        for it in range(its):
+            gate = p.gate_start_m + (p.gate_end_m - p.gate_start_m) * it / max(1, its - 1)
+            c, s = math.cos(yaw), math.sin(yaw)
+            rq = np.column_stack((c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]))
+            w = rq + np.array((x, y))
+            r, n, ok = self._associate(w, z, gate)
+            if int(ok.sum()) < p.min_inliers:
+                return Refusal("no_match", f"{int(ok.sum())} returns within {gate:.2f} m of the map")
+            r, n, rq = r[ok], n[ok], rq[ok]
+            J = np.column_stack((n[:, 0], n[:, 1], n[:, 1] * rq[:, 0] - n[:, 0] * rq[:, 1]))
+            a = np.abs(r)
+            wt = np.where(a <= p.huber_m, 1.0, p.huber_m / np.maximum(a, 1e-12))
+            H = (J * wt[:, None]).T @ J
+            g = (J * wt[:, None]).T @ r
+            try:
+                step = -np.linalg.solve(H + 1e-6 * np.trace(H) * np.eye(3), g)
+            except np.linalg.LinAlgError:
+                return Refusal("degenerate", "singular normal equations")
+            x, y, yaw = x + float(step[0]), y + float(step[1]), yaw + float(step[2])
+            if it >= 2 and abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4 and abs(step[2]) < 1e-5:
+                its = it + 1
+                break
+        # the fit at the solution
+        c, s = math.cos(yaw), math.sin(yaw)
+        rq = np.column_stack((c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]))
+        r, n, ok = self._associate(rq + np.array((x, y)), z, p.gate_end_m)
+        inl = int(ok.sum())
+        frac = inl / len(q)
+        if inl < p.min_inliers or frac < p.min_inlier_fraction:
+            return Refusal("no_match", f"{inl} of {len(q)} returns on the map")
+        r, n, rq = r[ok], n[ok], rq[ok]
+        a = np.abs(r)
+        wt = np.where(a <= p.huber_m, 1.0, p.huber_m / np.maximum(a, 1e-12))
+        rms = math.sqrt(float((wt * r * r).sum() / wt.sum()))
+        if rms > p.max_rms_m:
+            return Refusal("residual", f"rms {100 * rms:.1f} cm")
+        J = np.column_stack((n[:, 0], n[:, 1], n[:, 1] * rq[:, 0] - n[:, 0] * rq[:, 1]))
+        H = (J * wt[:, None]).T @ J
+        evals, evecs = np.linalg.eigh(H)
+        if evals[0] <= 1e-9 * max(evals[-1], 1e-12):
+            return Refusal("degenerate", "the points do not constrain the pose")
+        sigma2 = float((wt * r * r).sum()) / max(1.0, float(wt.sum()) - 3.0)
+        cov = p.covariance_inflation * sigma2 * (evecs / evals) @ evecs.T
+        if math.sqrt(max(cov[0, 0], cov[1, 1])) > p.max_sigma_m or math.sqrt(cov[2, 2]) > p.max_sigma_rad:
+            return Refusal("degenerate", "a direction the points barely constrain")
+        cov = cov + np.diag([p.floor_sigma_m ** 2, p.floor_sigma_m ** 2, p.floor_sigma_rad ** 2])
+        yaw = math.remainder(yaw, 2.0 * math.pi)
+        return PoseFix(t_ref, x, y, yaw, 0.5 * (cov + cov.T), inl, frac, rms, its)
