@@ -6,7 +6,7 @@ bus:
 camera:
   fps: 25.0
   layout: court
-  resolution: VGA
+  resolution: HD
   type: sim
 instance: rig1
 seed: 0

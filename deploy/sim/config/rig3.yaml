@@ -6,7 +6,7 @@ bus:
 camera:
   fps: 25.0
   layout: court
-  resolution: VGA
+  resolution: HD
   type: sim
 instance: rig3
 seed: 0

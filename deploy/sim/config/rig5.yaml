@@ -6,7 +6,7 @@ bus:
 camera:
   fps: 25.0
   layout: court
-  resolution: VGA
+  resolution: HD
   type: sim
 instance: rig5
 seed: 0

@@ -56,7 +56,9 @@ def sim(  # noqa: PLR0917 - typer options
     trials: Annotated[int, typer.Option(min=1, help="balls to feed (the paper: 15)")] = 15,
     seed: Annotated[int, typer.Option(min=0)] = 0,
     report: Annotated[Path | None, typer.Option(help="report folder (default reports/sim-<time>)")] = None,
-    resolution: Annotated[str, typer.Option(help="simulated cameras' ZED mode: VGA, HD, FHD, 2K")] = "VGA",
+    # HD: a court-8m ball is 2.4-6 px there (at VGA 1-3 px, below the orange threshold) and six
+    # rigs still run at ~25 Hz beside the match on two cores.
+    resolution: Annotated[str, typer.Option(help="simulated cameras' ZED mode: VGA, HD, FHD, 2K")] = "HD",
     rerun: Annotated[bool, typer.Option(help="write a Rerun recording (match.rrd)")] = True,
     lidar: Annotated[bool, typer.Option(help="simulate the LiDAR and run LiDAR odometry")] = False,
     timeout_s: Annotated[float, typer.Option(help="give up after this long (0: trials x 30 s)")] = 0.0,
