@@ -185,8 +185,10 @@ class StrategizerCore:
         out = Outputs()
         self.arm = msg
         a = self.active
-        if a is not None and msg.plan_id == a.plan_id and msg.status in (s.ArmStatus.REFUSED, s.ArmStatus.SAFE_HOLD,
-                                                                         s.ArmStatus.FAULT):
+        # Our trajectory is gone if the driver refused it, or if it holds or faulted whatever it ran
+        # (its plan id is then the one it stopped, not ours): plan again from where it says it is.
+        if a is not None and ((msg.plan_id == a.plan_id and msg.status == s.ArmStatus.REFUSED)
+                              or msg.status in (s.ArmStatus.SAFE_HOLD, s.ArmStatus.FAULT)):
             out.log("arm dropped our trajectory", plan_id=a.plan_id, status=str(msg.status), reason=msg.reason)
             self.active = None
         return out
