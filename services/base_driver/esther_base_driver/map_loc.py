@@ -150,6 +150,14 @@ class NearestGrid:
     radius: F64
     z_lo: F64
     z_hi: F64
+    table: F64 = field(init=False)  # (K, 9): anchor x, y, normal x, y, length, radius, z_lo, z_hi, is_segment
+    any_circle: bool = field(init=False)
+
+    def __post_init__(self) -> None:
+        table = np.column_stack((self.anchor, self.normal, self.length, self.radius, self.z_lo, self.z_hi,
+                                 self.is_segment.astype(float)))
+        object.__setattr__(self, "table", np.ascontiguousarray(table))
+        object.__setattr__(self, "any_circle", bool((~self.is_segment).any()))
 
     @classmethod
     def build(cls, fp: Footprints, *, cell_m: float = 0.1, margin_m: float = 2.0, height_slack_m: float = 0.1
@@ -300,29 +308,38 @@ class MapLocalizer:
         ct, st = np.cos(th), np.sin(th)
         return np.column_stack((ox + ct * bx - st * by, oy + st * bx + ct * by)), bz
 
-    def _associate(self, w: F64, z: F64, gate: float) -> tuple[F64, F64, NDArray[np.bool_]]:
-        """Signed residual and unit normal of each world point to its nearest footprint; in-gate mask
-        (the footprint's height range must hold the point's height)."""
+    def _associate(self, wx: F64, wy: F64, z: F64, gate: float) -> tuple[F64, F64, F64, NDArray[np.bool_]]:
+        """Signed residual and unit normal (x, y) of each world point to its nearest footprint, and
+        which are in the gate (the footprint's height range must hold the point's height too)."""
         g = self.grid
-        ix = np.floor((w[:, 0] - g.x0) / g.cell_m).astype(np.intp)
-        iy = np.floor((w[:, 1] - g.y0) / g.cell_m).astype(np.intp)
-        inside = (ix >= 0) & (ix < g.nearest.shape[0]) & (iy >= 0) & (iy < g.nearest.shape[1])
-        k = np.where(inside, g.nearest[np.clip(ix, 0, g.nearest.shape[0] - 1), np.clip(iy, 0, g.nearest.shape[1] - 1)],
-                     0)
-        px, py = w[:, 0] - g.anchor[k, 0], w[:, 1] - g.anchor[k, 1]
-        is_seg = g.is_segment[k]
-        # segments: signed distance to the line, and how far the point lies beyond an end
-        nx, ny = g.normal[k, 0], g.normal[k, 1]
-        along = py * nx - px * ny  # the tangent is (-ny, nx)
-        over = np.maximum(0.0, np.maximum(-along, along - g.length[k]))
-        r_seg = nx * px + ny * py
-        # circles: distance to the rim along the radius
-        rho = np.maximum(np.hypot(px, py), 1e-9)
-        res = np.where(is_seg, r_seg, rho - g.radius[k])
-        nrm = np.where(is_seg[:, None], np.column_stack((nx, ny)), np.column_stack((px / rho, py / rho)))
-        dist = np.where(is_seg, np.hypot(r_seg, over), np.abs(res))
-        ok = inside & (dist <= gate) & (z >= g.z_lo[k]) & (z <= g.z_hi[k])
-        return res, nrm, ok
+        nxc, nyc = g.nearest.shape
+        ix = ((wx - g.x0) * (1.0 / g.cell_m)).astype(np.intp)  # truncation: cells of points inside
+        iy = ((wy - g.y0) * (1.0 / g.cell_m)).astype(np.intp)
+        inside = (wx >= g.x0) & (ix < nxc) & (wy >= g.y0) & (iy < nyc)
+        k = g.nearest.ravel()[np.clip(ix, 0, nxc - 1) * nyc + np.clip(iy, 0, nyc - 1)]
+        ax, ay, nx, ny, length, radius, z_lo, z_hi, seg = g.table[k].T
+        px, py = wx - ax, wy - ay
+        r = nx * px + ny * py  # segments: signed distance to the line
+        if g.any_circle:
+            is_seg = seg > 0.5
+            rho = np.maximum(np.hypot(px, py), 1e-9)
+            r = np.where(is_seg, r, rho - radius)  # circles: distance to the rim, along the radius
+            nx = np.where(is_seg, nx, px / rho)
+            ny = np.where(is_seg, ny, py / rho)
+        along = py * nx - px * ny  # along a segment (its tangent is (-ny, nx)); circles: 0
+        over = np.maximum(0.0, np.maximum(-along, along - length)) * seg  # beyond a segment's end
+        ok = inside & (r * r + over * over <= gate * gate) & (z >= z_lo) & (z <= z_hi)
+        return r, nx, ny, ok
+
+    def _normal_equations(self, r: F64, nx: F64, ny: F64, rx: F64, ry: F64) -> tuple[F64, F64, float, float]:
+        """Huber-weighted Gauss-Newton terms of point-to-line residuals r(x, y, yaw): the Hessian
+        J'WJ, the gradient J'Wr, sum(w r^2) and sum(w). J's rows: (nx, ny, n x (R q))."""
+        hub = self.params.huber_m
+        a = np.abs(r)
+        wt = np.where(a <= hub, 1.0, hub / np.maximum(a, 1e-12))
+        J = np.stack((nx, ny, ny * rx - nx * ry))
+        Jw = J * wt
+        return Jw @ J.T, Jw @ r, float(wt @ (r * r)), float(wt.sum())
 
     def register(self, pts: F64, stamp: float, duration_s: float, t_ref: float,  # noqa: PLR0917
                  pose: tuple[float, float, float], v: float, omega: float) -> PoseFix | Refusal:
@@ -341,49 +358,40 @@ class MapLocalizer:
         if len(q) < p.min_inliers:
             return Refusal("too_few_points", f"{len(q)} usable returns")
         x, y, yaw = pose
+        qx, qy = np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1])
         its = max(1, p.iterations)
         for it in range(its):
             gate = p.gate_start_m + (p.gate_end_m - p.gate_start_m) * it / max(1, its - 1)
             c, s = math.cos(yaw), math.sin(yaw)
-            rq = np.column_stack((c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]))
-            w = rq + np.array((x, y))
-            r, n, ok = self._associate(w, z, gate)
+            rx, ry = c * qx - s * qy, s * qx + c * qy
+            r, nx, ny, ok = self._associate(rx + x, ry + y, z, gate)
             if int(ok.sum()) < p.min_inliers:
                 return Refusal("no_match", f"{int(ok.sum())} returns within {gate:.2f} m of the map")
-            r, n, rq = r[ok], n[ok], rq[ok]
-            J = np.column_stack((n[:, 0], n[:, 1], n[:, 1] * rq[:, 0] - n[:, 0] * rq[:, 1]))
-            a = np.abs(r)
-            wt = np.where(a <= p.huber_m, 1.0, p.huber_m / np.maximum(a, 1e-12))
-            H = (J * wt[:, None]).T @ J
-            g = (J * wt[:, None]).T @ r
+            H, g, _, _ = self._normal_equations(r[ok], nx[ok], ny[ok], rx[ok], ry[ok])
             try:
                 step = -np.linalg.solve(H + 1e-6 * np.trace(H) * np.eye(3), g)
             except np.linalg.LinAlgError:
                 return Refusal("degenerate", "singular normal equations")
             x, y, yaw = x + float(step[0]), y + float(step[1]), yaw + float(step[2])
-            if it >= 2 and abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4 and abs(step[2]) < 1e-5:
+            if it >= 1 and abs(step[0]) < 3e-4 and abs(step[1]) < 3e-4 and abs(step[2]) < 5e-5:
                 its = it + 1
                 break
         # the fit at the solution
         c, s = math.cos(yaw), math.sin(yaw)
-        rq = np.column_stack((c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]))
-        r, n, ok = self._associate(rq + np.array((x, y)), z, p.gate_end_m)
+        rx, ry = c * qx - s * qy, s * qx + c * qy
+        r, nx, ny, ok = self._associate(rx + x, ry + y, z, p.gate_end_m)
         inl = int(ok.sum())
         frac = inl / len(q)
         if inl < p.min_inliers or frac < p.min_inlier_fraction:
             return Refusal("no_match", f"{inl} of {len(q)} returns on the map")
-        r, n, rq = r[ok], n[ok], rq[ok]
-        a = np.abs(r)
-        wt = np.where(a <= p.huber_m, 1.0, p.huber_m / np.maximum(a, 1e-12))
-        rms = math.sqrt(float((wt * r * r).sum() / wt.sum()))
+        H, _, wrr, wsum = self._normal_equations(r[ok], nx[ok], ny[ok], rx[ok], ry[ok])
+        rms = math.sqrt(wrr / wsum)
         if rms > p.max_rms_m:
             return Refusal("residual", f"rms {100 * rms:.1f} cm")
-        J = np.column_stack((n[:, 0], n[:, 1], n[:, 1] * rq[:, 0] - n[:, 0] * rq[:, 1]))
-        H = (J * wt[:, None]).T @ J
         evals, evecs = np.linalg.eigh(H)
         if evals[0] <= 1e-9 * max(evals[-1], 1e-12):
             return Refusal("degenerate", "the points do not constrain the pose")
-        sigma2 = float((wt * r * r).sum()) / max(1.0, float(wt.sum()) - 3.0)
+        sigma2 = wrr / max(1.0, wsum - 3.0)
         cov = p.covariance_inflation * sigma2 * (evecs / evals) @ evecs.T
         if math.sqrt(max(cov[0, 0], cov[1, 1])) > p.max_sigma_m or math.sqrt(cov[2, 2]) > p.max_sigma_rad:
             return Refusal("degenerate", "a direction the points barely constrain")

@@ -171,10 +171,13 @@ class ObstacleFilter:
         if wx.size == 0:
             self.points = np.zeros((0, 2))
             return self.points
-        cells = np.floor(np.stack([wx, wy], axis=1) / self.cell_m).astype(np.int64)
-        uniq, counts = np.unique(cells, axis=0, return_counts=True)
+        # cells as one int64 key each (a 1D unique is ~10x cheaper than np.unique(axis=0) on rows)
+        cx = np.floor(wx / self.cell_m).astype(np.int64)
+        cy = np.floor(wy / self.cell_m).astype(np.int64)
+        uniq, counts = np.unique((cx << 32) + (cy + (1 << 31)), return_counts=True)
         dense = uniq[counts >= self.min_points_per_cell]
-        self.points = (dense.astype(float) + 0.5) * self.cell_m
+        ux, uy = dense >> 32, (dense & 0xFFFFFFFF) - (1 << 31)
+        self.points = (np.column_stack((ux, uy)).astype(float) + 0.5) * self.cell_m
         return self.points
 
 
