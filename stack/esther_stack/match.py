@@ -41,7 +41,7 @@ class MatchConfig:
     latency_max_ms: float = 100.0
     # Rig clocks are synchronised by chrony to a few ms.
     clock_offset_std_ms: float = 2.0
-    with_lidar: bool = False
+    with_lidar: bool = True
     robot: str = "esther"
     first_launch_s: float = 5.0
     gap_s: float = 4.0
