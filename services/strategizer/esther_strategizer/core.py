@@ -80,6 +80,8 @@ class CoreConfig:
     # ... on predictions whose height is known to this (1 sigma): the first ones after the bounce
     # are ~10-20 cm off and would make the shoulder chase them.
     swing_max_height_std_m: float = 0.05
+    # A held or faulted arm counts as at rest (the driver's hold point) below this joint speed.
+    arm_at_rest_rps: float = 0.05
 
 
 Event = tuple[str, dict[str, Any]]
@@ -341,13 +343,19 @@ class StrategizerCore:
             return a.knots.q[-1].copy(), np.zeros(7)
         if self.arm is None:
             return None
+        if self.arm.status in (s.ArmStatus.SAFE_HOLD, s.ArmStatus.FAULT):
+            # The driver brakes on its own reference and then holds it: a new trajectory must start
+            # there, at rest. Until the measured speed says the brake is over there is no such point.
+            if float(np.max(np.abs(self.arm.qd))) > self.cfg.arm_at_rest_rps:
+                return None
+            return np.asarray(self.arm.q, dtype=float), np.zeros(7)
         return np.asarray(self.arm.q, dtype=float), np.asarray(self.arm.qd, dtype=float)
 
     def _plan_stroke(self, now: float, msg: s.BallPrediction, c: Contact, out: Outputs) -> None:
         t_s = now + self.cfg.command_lead_s
         state = self._arm_state_at(t_s)
         if state is None:
-            self._refuse(now, msg, "no arm state yet", out, c)
+            self._refuse(now, msg, "no arm state yet, or the arm is braking to a hold", out, c)
             return
         q0, v0 = state
         knots, q_start, q_end, why = stroke_knots(q0, v0, t_s, c.q_contact, c.t_contact, shape=self.shape)
@@ -379,8 +387,8 @@ class StrategizerCore:
 
         The swing's timing is committed, the ball's is not: a ball early by 30 ms meets a racket that
         is still ~10 cm lower (shoulder rising at ~2.8 m/s, ball falling). So the meeting is found on
-        the committed racket path (forward kinematics of the running trajectory, from the chair where
-        the base says it is) and the ball's predicted path: the time the ball reaches the face's
+        the committed racket path (forward kinematics of the running trajectory, from the planned
+        chair pose) and the ball's predicted path: the time the ball reaches the face's
         plane. The racket centre's miss there is then removed with shoulder pitch (least squares on
         its column of the Jacobian), which moves the racket at that time by the same angle as at
         contact while the shoulder cruises.
@@ -389,9 +397,9 @@ class StrategizerCore:
         assert c is not None
         if math.sqrt(max(msg.covariance[2][2], 0.0)) > self.cfg.swing_max_height_std_m:
             return
-        base = self.base
-        chair = (base.x, base.y, base.yaw) if base is not None else c.chair
-        world = wam.chair_pose(*chair) @ wam.MOUNT
+        # The chair as planned: from the base's live estimate instead, 30 court-8m trials gave 57% hits
+        # against 80% (its yaw and position wander by more than the chair's own error at contact).
+        world = wam.chair_pose(*c.chair) @ wam.MOUNT
         P0, V0, tc0 = np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross
         G = np.array([0.0, 0.0, -9.81])
 
@@ -503,7 +511,9 @@ class StrategizerCore:
         a = self.active
         if a is not None and now < a.t_end + (self.cfg.ready_delay_s if a.contact is not None else 0.0):
             return
-        if self.arm.status not in (s.ArmStatus.HOLDING, s.ArmStatus.SAFE_HOLD):
+        if self.arm.status not in (s.ArmStatus.HOLDING, s.ArmStatus.SAFE_HOLD, s.ArmStatus.FAULT):
+            return
+        if float(np.max(np.abs(self.arm.qd))) > self.cfg.arm_at_rest_rps:
             return
         if float(np.max(np.abs(np.asarray(self.arm.q) - self.ready_q))) < self.cfg.ready_tolerance_rad:
             return
