@@ -179,3 +179,13 @@ def test_a_wrong_initial_pose_is_refused_never_fused() -> None:
     x, y, _ = node.ekf.pose
     assert abs(x - 1.2) < 0.01 and abs(y + 0.8) < 0.01
     assert "refused" in node.health().summary
+
+
+def test_a_chair_put_on_its_mark_by_hand_is_pulled_onto_the_map() -> None:
+    """8 cm and 30 mrad off, within the initial pose's stated uncertainty: the fixes correct it."""
+    home = (0.0, 0.0, math.pi / 2)
+    h, _world, node = _rig(home, (0.06, -0.05, home[2] + 0.03))
+    h.run_for(1.0)
+    assert node.ekf.fix_updates > 10
+    x, y, yaw = node.ekf.pose
+    assert abs(x) < 0.005 and abs(y) < 0.005 and abs(yaw - home[2]) < 0.002

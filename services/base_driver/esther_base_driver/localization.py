@@ -70,13 +70,15 @@ class EkfParams:
 
 class BaseEkf:
     def __init__(self, params: EkfParams | None = None, pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 t: float = 0.0) -> None:
+                 t: float = 0.0, pose_sigma: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)) -> None:
         self.p = params or EkfParams()
         self.x = np.zeros(N)
         self.x[IX], self.x[IY], self.x[IYAW] = pose
         self.x[CX:] = self.x[IX:IYAW + 1]
         self.x[IK] = 1.0
-        self.P = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4, 1e-2, self.p.wheel_scale_sigma ** 2, 1e-6, 1e-6, 1e-6])
+        sx, sy, syaw = pose_sigma
+        self.P = np.diag([sx ** 2, sy ** 2, syaw ** 2, 1e-4, 1e-4, 1e-4, 1e-2, self.p.wheel_scale_sigma ** 2,
+                          sx ** 2, sy ** 2, syaw ** 2])
         self.t = t
         self.accel_in = 0.0
         self.t_imu = -math.inf

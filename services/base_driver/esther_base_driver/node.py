@@ -108,6 +108,10 @@ class BaseDriverSettings(ServiceSettings):
     initial_x: float = 0.0
     initial_y: float = 0.0
     initial_yaw: float = 0.0
+    # How well the initial pose is known: a chair put on its mark by hand. The map localization
+    # fuses fixes within the filter's gate of it (~5 sigmas) and refuses the rest.
+    initial_pose_sigma_m: float = Field(default=0.03, gt=0.0)
+    initial_yaw_sigma_rad: float = Field(default=0.02, gt=0.0)
     # Who may release an E-stop (EStop.source, on keys.estop_release; the router's ACL guards the key).
     estop_release_sources: tuple[str, ...] = ("ops",)
     mode_period_s: float = Field(default=1.0, gt=0.0)
@@ -136,7 +140,7 @@ class BaseDriverNode(Node):
         # bound the pose without it (and a driver that never gets a scan keeps the plain filter).
         lidar_fused = st.lidar.enabled and st.lidar.odometry
         self.ekf_params = EkfParams(wheel_scale_sigma=0.02, wheel_scale_walk=1e-4) if lidar_fused else EkfParams()
-        self.ekf = BaseEkf(self.ekf_params, (st.initial_x, st.initial_y, st.initial_yaw), now)
+        self.ekf = BaseEkf(self.ekf_params, (st.initial_x, st.initial_y, st.initial_yaw), now, self._pose_sigma())
         self.odom = WheelOdometry(CHAIR.encoder_cpr, CHAIR.gear_ratio, CHAIR.wheel_radius_m)
         self.goal: s.BaseGoal | None = None
         self.goal_rx = -math.inf
@@ -185,6 +189,9 @@ class BaseDriverNode(Node):
         ctx.scheduler.call_every(1.0 / st.state_rate_hz, self.publish_state)
         ctx.scheduler.call_every(st.mode_period_s, self.publish_mode)
         self.publish_mode()
+
+    def _pose_sigma(self) -> tuple[float, float, float]:
+        return self.st.initial_pose_sigma_m, self.st.initial_pose_sigma_m, self.st.initial_yaw_sigma_rad
 
     def _make_link(self) -> McuLink:
         ls = self.st.link
@@ -472,7 +479,8 @@ class BaseDriverNode(Node):
         vals = [float(v) for v in x[:5]]
         if not all(math.isfinite(v) for v in vals) or not np.isfinite(P3).all():
             self.ctx.log.error("localization diverged: resetting at the last finite pose")
-            self.ekf = BaseEkf(self.ekf_params, (self.st.initial_x, self.st.initial_y, self.st.initial_yaw), now)
+            self.ekf = BaseEkf(self.ekf_params, (self.st.initial_x, self.st.initial_y, self.st.initial_yaw), now,
+                               self._pose_sigma())
             return
         self.pub_state.put(s.BaseState(
             stamp=now, x=vals[0], y=vals[1], yaw=vals[2], v=vals[3], omega=vals[4],
