@@ -69,3 +69,7 @@ def test_decode_scan_checks_the_count() -> None:
     assert decode_scan(b64, 3).shape == (3, 3)
     with pytest.raises(ValueError, match="header says 4"):
         decode_scan(b64, 4)
+    bad = np.arange(9, dtype="<f4")
+    bad[4] = np.nan  # the middle point
+    pts = decode_scan(base64.b64encode(bad.tobytes()).decode(), 3)
+    assert pts.shape == (2, 3) and pts.dtype == np.float64 and pts[1, 0] == 6.0

@@ -187,5 +187,6 @@ def decode_scan(points_b64: str, count: int) -> np.ndarray:
     arr = np.frombuffer(raw, dtype="<f4")
     if arr.size != 3 * count:
         raise ValueError(f"scan holds {arr.size / 3:.1f} points, header says {count}")
-    pts = arr.reshape(-1, 3).astype(float)
-    return pts[np.isfinite(pts).all(axis=1)]
+    pts = arr.reshape(-1, 3)
+    finite = np.isfinite(arr).reshape(-1, 3).all(axis=1)  # checked in float32: no copy when all are
+    return (pts if finite.all() else pts[finite]).astype(float)
