@@ -7,7 +7,7 @@ initial_x: 0.0
 initial_y: 0.0
 initial_yaw: 1.5707963267948966
 lidar:
-  enabled: false
+  enabled: true
 link:
   rc_switch: autonomous
   type: sim

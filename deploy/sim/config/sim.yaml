@@ -9,4 +9,4 @@ model_detections: none
 scenario: court-8m
 seed: 0
 trials: 3
-with_lidar: false
+with_lidar: true
