@@ -92,6 +92,17 @@ def test_moves_early_toward_the_balls_lateral_position() -> None:
     assert c.on_ball_state(ball.model_copy(update={"stamp": 0.21}), 0.21).goal is None  # unchanged
 
 
+def test_the_early_move_ignores_returns_and_vague_first_states() -> None:
+    c = core()
+    ret = s.BallState(stamp=0.2, flight_id=5, position=(2.0, -1.0, 1.4), velocity=(12.0, 0.5, 3.0), lift=(0, 0, 0),
+                      position_covariance=I3, velocity_covariance=I3, bounced=False, detections=20)
+    assert c.on_ball_state(ret, 0.2).goal is None  # the robot's own return, flying away
+    vague = s.BallState(stamp=0.3, flight_id=6, position=(7.5, -0.8, 1.4), velocity=(-5.0, -0.4, 3.0),
+                        lift=(0, 0, 0), position_covariance=I3,
+                        velocity_covariance=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)), bounced=False, detections=4)
+    assert c.on_ball_state(vague, 0.3).goal is None  # 1 m/s lateral over 1.5 s: not worth a move yet
+
+
 def test_arm_refusal_drops_the_plan_and_leaving_autonomous_brakes() -> None:
     c = core()
     out = c.on_prediction(pred(1.0), 1.0)
