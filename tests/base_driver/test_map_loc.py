@@ -189,3 +189,19 @@ def test_a_chair_put_on_its_mark_by_hand_is_pulled_onto_the_map() -> None:
     assert node.ekf.fix_updates > 10
     x, y, yaw = node.ekf.pose
     assert abs(x) < 0.005 and abs(y) < 0.005 and abs(yaw - home[2]) < 0.002
+
+
+def test_a_filter_that_drifted_while_confident_is_relocked() -> None:
+    """Knocked 6 cm off with a millimetre covariance: the gate refuses the map, then agreeing fixes relock it."""
+    home = (0.0, 0.0, math.pi / 2)
+    h, _world, node = _rig(home, home)
+    h.run_for(0.5)
+    node.ekf.x[0] += 0.06
+    node.ekf.P[:3, :3] = np.diag([1e-6, 1e-6, 1e-7])
+    h.run_for(0.2)
+    assert node.map_loc is not None and node.map_loc.refused["gate"] >= 2
+    h.run_for(0.5)
+    assert node.ekf.relocks == 1
+    x, y, _ = node.ekf.pose
+    assert abs(x) < 0.005 and abs(y) < 0.005
+    assert "relocks 1" in node.health().summary

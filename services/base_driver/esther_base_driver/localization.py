@@ -93,6 +93,7 @@ class BaseEkf:
         self.lidar_rejected = 0
         self.fix_updates = 0
         self.fix_rejected = 0
+        self.relocks = 0
         self.last_fix_chi2 = math.nan
 
     # --- prediction
@@ -219,11 +220,14 @@ class BaseEkf:
                 self.lidar_updates += 1
         self.clone()
 
-    def pose_fix(self, t: float, x: float, y: float, yaw: float, R: np.ndarray) -> bool:
+    def pose_fix(self, t: float, x: float, y: float, yaw: float, R: np.ndarray, *, relock: bool = False) -> bool:
         """Fuse an absolute pose (map-based LiDAR localization) with its covariance ``R`` (3x3).
 
         Chi-square gated against the filter's prediction: a fix the filter cannot have produced
         (a registration to the wrong wall, a wrong initial pose) is refused, counted, not fused.
+        ``relock``: the caller has seen the map agree with itself against the filter for a while
+        (the filter drifted while confident, e.g. through a slip): the filter's pose covariance is
+        grown by the innovation so the fix is fused as what it is, not gated.
         """
         self.predict(t)
         H = np.zeros((3, N))
@@ -232,9 +236,12 @@ class BaseEkf:
         h = self.x[[IX, IY, IYAW]].copy()
         innov = z - h
         innov[2] = wrap(float(innov[2]))
+        if relock:
+            self.P[:3, :3] += np.outer(innov, innov) + np.diag(np.square(innov))
+            self.relocks += 1
         S = H @ self.P @ H.T + R
         self.last_fix_chi2 = float(innov @ np.linalg.solve(S, innov))
-        if self.last_fix_chi2 > self.p.pose_fix_gate_chi2:
+        if not relock and self.last_fix_chi2 > self.p.pose_fix_gate_chi2:
             self.fix_rejected += 1
             return False
         self._update(z, h, H, R, angle_rows=(2,))

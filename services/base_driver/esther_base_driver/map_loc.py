@@ -8,8 +8,8 @@ firing time follows from its azimuth), and point-to-line ICP from the filter's p
 finds the pose that lays the points on the map:
 
 - association: each point to the nearest footprint whose height range holds the point's height,
-  within a gate that shrinks over the iterations (a person, a ball machine or a bag is far from
-  every footprint and drops out);
+  within a gate (wide for the first iteration, narrow after it: a person, a ball machine or a bag
+  is far from every footprint and drops out);
 - Gauss-Newton on the signed point-to-line (point-to-circle) distances, Huber weights;
 - covariance: the inverse of the fit's Hessian scaled by its weighted residual variance, inflated
   for the correlation of neighbouring returns (a wall is one surface, not independent points) and
@@ -227,8 +227,8 @@ class MapLocParams:
     # a millimetre and cost a fifth.
     max_points: int = 1200
     iterations: int = 8
-    # Association gate, shrinking from the first to the last iteration: the first admits the
-    # filter's worst plausible error, the last only what range noise and deskewing leave.
+    # Association gate: the first iteration's admits the filter's worst plausible error, the later
+    # ones' only what range noise and deskewing leave.
     gate_start_m: float = 0.5
     gate_end_m: float = 0.15
     huber_m: float = 0.05  # ~1.5 range-noise sigmas of a Puck (3 cm)
@@ -359,32 +359,35 @@ class MapLocalizer:
             return Refusal("too_few_points", f"{len(q)} usable returns")
         x, y, yaw = pose
         qx, qy = np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1])
-        its = max(1, p.iterations)
+        its = max(2, p.iterations)
+        converged = False
         for it in range(its):
-            gate = p.gate_start_m + (p.gate_end_m - p.gate_start_m) * it / max(1, its - 1)
+            gate = p.gate_start_m if it == 0 else p.gate_end_m
             c, s = math.cos(yaw), math.sin(yaw)
             rx, ry = c * qx - s * qy, s * qx + c * qy
             r, nx, ny, ok = self._associate(rx + x, ry + y, z, gate)
             if int(ok.sum()) < p.min_inliers:
                 return Refusal("no_match", f"{int(ok.sum())} returns within {gate:.2f} m of the map")
-            H, g, _, _ = self._normal_equations(r[ok], nx[ok], ny[ok], rx[ok], ry[ok])
+            H, g, wrr, wsum = self._normal_equations(r[ok], nx[ok], ny[ok], rx[ok], ry[ok])
             try:
                 step = -np.linalg.solve(H + 1e-6 * np.trace(H) * np.eye(3), g)
             except np.linalg.LinAlgError:
                 return Refusal("degenerate", "singular normal equations")
             x, y, yaw = x + float(step[0]), y + float(step[1]), yaw + float(step[2])
             if it >= 1 and abs(step[0]) < 3e-4 and abs(step[1]) < 3e-4 and abs(step[2]) < 5e-5:
-                its = it + 1
+                # converged: this iteration's fit (at the final gate, a fraction of a millimetre
+                # from the solution) is the fit at the solution
+                its, converged = it + 1, True
                 break
-        # the fit at the solution
-        c, s = math.cos(yaw), math.sin(yaw)
-        rx, ry = c * qx - s * qy, s * qx + c * qy
-        r, nx, ny, ok = self._associate(rx + x, ry + y, z, p.gate_end_m)
+        if not converged:
+            c, s = math.cos(yaw), math.sin(yaw)
+            rx, ry = c * qx - s * qy, s * qx + c * qy
+            r, nx, ny, ok = self._associate(rx + x, ry + y, z, p.gate_end_m)
+            H, _, wrr, wsum = self._normal_equations(r[ok], nx[ok], ny[ok], rx[ok], ry[ok])
         inl = int(ok.sum())
         frac = inl / len(q)
         if inl < p.min_inliers or frac < p.min_inlier_fraction:
             return Refusal("no_match", f"{inl} of {len(q)} returns on the map")
-        H, _, wrr, wsum = self._normal_equations(r[ok], nx[ok], ny[ok], rx[ok], ry[ok])
         rms = math.sqrt(wrr / wsum)
         if rms > p.max_rms_m:
             return Refusal("residual", f"rms {100 * rms:.1f} cm")

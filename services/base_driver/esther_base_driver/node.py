@@ -68,6 +68,13 @@ class LidarSettings(BaseModel):
     localization_points: int = Field(default=600, ge=50)
     # A scan older than this on arrival is not registered (its deskew would extrapolate too far).
     localization_max_age_ms: float = Field(default=200.0, gt=0.0)
+    # This many gated-out fixes in a row that agree with one another to within these spreads mean
+    # the filter drifted while confident (a slip): the last is fused with the filter's covariance
+    # grown to match. 0: never. A wrong initial pose far off never gets here: its scans do not
+    # fit the map at all.
+    localization_relock_scans: int = Field(default=5, ge=0)
+    localization_relock_spread_m: float = Field(default=0.02, gt=0.0)
+    localization_relock_spread_rad: float = Field(default=0.01, gt=0.0)
 
 
 class BaseDriverSettings(ServiceSettings):
@@ -160,6 +167,7 @@ class BaseDriverNode(Node):
         self.rejected_goals = 0
         self.lidar_odom = None
         self.map_loc: MapLocalizer | None = None
+        self._gated: list[tuple[float, float, float]] = []  # gated-out fixes minus the filter's pose
         if ls.enabled and ls.localization:
             self.map_loc = MapLocalizer(Footprints.from_map(load_hall_map(ls.map_file)), ls.mount_xyz, ls.mount_yaw,
                                         MapLocParams(max_points=ls.localization_points))
@@ -271,8 +279,26 @@ class BaseDriverNode(Node):
             self.map_loc.refused["error"] += 1
             self.ctx.log.warning("map localization failed on a scan: %s", exc)
             return
-        if isinstance(fix, PoseFix) and not self.ekf.pose_fix(t, fix.x, fix.y, fix.yaw, fix.covariance):
-            self.map_loc.refused["gate"] += 1  # fits the map, but not where the filter can be
+        if not isinstance(fix, PoseFix):
+            self._gated = []
+            return
+        if self.ekf.pose_fix(t, fix.x, fix.y, fix.yaw, fix.covariance):
+            self._gated = []
+            return
+        self.map_loc.refused["gate"] += 1  # fits the map, but not where the filter can be
+        # Fixes that fit the map well, agree with one another (after the odometry's motion
+        # between them) and all disagree with the filter: the filter is what drifted.
+        pose = self.ekf.pose
+        self._gated.append((fix.x - pose[0], fix.y - pose[1], math.remainder(fix.yaw - pose[2], 2 * math.pi)))
+        n = self.st.lidar.localization_relock_scans
+        if n and len(self._gated) >= n:
+            d = np.array(self._gated[-n:])
+            if (np.ptp(d[:, :2], axis=0).max() <= self.st.lidar.localization_relock_spread_m
+                    and np.ptp(d[:, 2]) <= self.st.lidar.localization_relock_spread_rad):
+                self.ekf.pose_fix(t, fix.x, fix.y, fix.yaw, fix.covariance, relock=True)
+                self.ctx.log.warning("map localization relocked: the filter was %.1f cm off",
+                                     100 * math.hypot(d[-1, 0], d[-1, 1]))
+                self._gated = []
 
     def on_estop(self, msg: s.EStop, key: str) -> None:
         if msg.engaged:
@@ -502,7 +528,7 @@ class BaseDriverNode(Node):
         if self.map_loc is not None:
             ml = self.map_loc
             refused = ", ".join(f"{k} {v}" for k, v in sorted(ml.refused.items())) or "none"
-            summary += f"; map fixes {self.ekf.fix_updates}, refused: {refused}"
+            summary += f"; map fixes {self.ekf.fix_updates}, relocks {self.ekf.relocks}, refused: {refused}"
         level = h.level
         if not self._link_alive(now):
             level = s.HealthLevel.ERROR
