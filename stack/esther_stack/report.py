@@ -61,7 +61,8 @@ class TrialLog:
     def __init__(self, plane_x: float) -> None:
         self.plane_x = plane_x
         self.trials: dict[int, Trial] = {}
-        self._predictions: list[tuple[float, float, tuple[float, float, float], bool]] = []
+        # (stamp, t_cross, point, confident, plane_x) of predictions on planes near the scenario's
+        self._predictions: list[tuple[float, float, tuple[float, float, float], bool, float]] = []
         self.stats: dict[str, s.ServiceStats] = {}
         self.health: dict[str, s.Health] = {}
 
@@ -82,9 +83,13 @@ class TrialLog:
             tr.chair_moved_m = e.chair_moved_m if e.chair_moved_m is not None else math.nan
             self._score(tr)
 
+    # The strategizer's plane follows the chair's x (a few mm to cm off the scenario's): such a
+    # prediction is scored against the truth carried along the ball's velocity to its plane.
+    PLANE_TOLERANCE_M = 0.3
+
     def on_prediction(self, p: s.BallPrediction) -> None:
-        if p.crosses and abs(p.plane_x - self.plane_x) < 1e-6:
-            self._predictions.append((p.stamp, p.t_cross, p.point, p.confident))
+        if p.crosses and abs(p.plane_x - self.plane_x) < self.PLANE_TOLERANCE_M:
+            self._predictions.append((p.stamp, p.t_cross, p.point, p.confident, p.plane_x))
 
     def on_stats(self, m: s.ServiceStats) -> None:
         self.stats[f"{m.service}/{m.instance}"] = m
@@ -97,14 +102,17 @@ class TrialLog:
         if math.isnan(tr.t_cross) or math.isnan(tr.t_launch):
             return
         flight = tr.t_cross - tr.t_launch
+        vx, vy, vz = tr.cross_velocity
         keep = []
-        for stamp, t_cross, point, confident in self._predictions:
+        for stamp, t_cross, point, confident, px in self._predictions:
             if tr.t_launch <= stamp <= tr.t_cross:
                 frac = (stamp - tr.t_launch) / flight
-                tr.predictions.append((frac, abs(point[1] - tr.cross_point[1]), abs(point[2] - tr.cross_point[2]),
-                                       abs(t_cross - tr.t_cross), confident))
+                dt = (px - self.plane_x) / vx if abs(vx) > 1e-6 else 0.0
+                y, z = tr.cross_point[1] + vy * dt, tr.cross_point[2] + vz * dt - 4.905 * dt * dt
+                tr.predictions.append((frac, abs(point[1] - y), abs(point[2] - z), abs(t_cross - (tr.t_cross + dt)),
+                                       confident))
             elif stamp > tr.t_cross:
-                keep.append((stamp, t_cross, point, confident))
+                keep.append((stamp, t_cross, point, confident, px))
         self._predictions = keep
 
     # ------------------------------------------------------------------ summary

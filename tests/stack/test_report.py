@@ -45,3 +45,23 @@ def test_summary_and_files(tmp_path: Path) -> None:
     assert [r["outcome"] for r in rows] == ["success", "success", "hit_unsuccessful", "miss"]
     for png in ("outcomes", "prediction_error", "success_by_chair_move", "time_to_plane", "interception_plane"):
         assert (tmp_path / f"{png}.png").stat().st_size > 1000
+
+
+def test_a_prediction_on_the_chairs_plane_is_scored_against_the_truth_carried_there() -> None:
+    """The hitting plane follows the chair's x: a perfect prediction 5 cm off the scenario's plane
+    scores zero error, one beyond the tolerance is not scored."""
+    log = TrialLog(plane_x=0.0)
+    v = (-5.0, 0.5, -1.0)
+    log.on_event(ev(0, 0.0, s.TrialEventKind.LAUNCH, (8.0, -1.0, 1.0), (-7.0, 0.0, 4.0)))
+    for px, stamp in ((-0.05, 1.0), (-0.5, 1.1)):
+        dt = px / v[0]
+        log.on_prediction(s.BallPrediction(
+            stamp=stamp, flight_id=0, plane_x=px, crosses=True, t_cross=2.0 + dt, t_cross_std=0.01,
+            point=(px, -1.1 + v[1] * dt, 1.3 + v[2] * dt - 4.905 * dt * dt),
+            covariance=((0, 0, 0), (0, 0.01, 0), (0, 0, 0.01)), velocity=v, bounces_before=0, confident=True))
+    log.on_event(ev(0, 2.0, s.TrialEventKind.CROSS_PLANE, (0.0, -1.1, 1.3), v))
+    log.on_event(ev(0, 3.0, s.TrialEventKind.OUTCOME, outcome=s.TrialOutcome.MISS))
+    (trial,) = log.done()
+    assert len(trial.predictions) == 1
+    _, ey, ez, et, _ = trial.predictions[0]
+    assert max(ey, ez, et) < 1e-9
