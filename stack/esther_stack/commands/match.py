@@ -60,7 +60,7 @@ def sim(  # noqa: PLR0917 - typer options
     # rigs still run at ~25 Hz beside the match on two cores.
     resolution: Annotated[str, typer.Option(help="simulated cameras' ZED mode: VGA, HD, FHD, 2K")] = "HD",
     rerun: Annotated[bool, typer.Option(help="write a Rerun recording (match.rrd)")] = True,
-    lidar: Annotated[bool, typer.Option(help="simulate the LiDAR and run LiDAR odometry")] = False,
+    lidar: Annotated[bool, typer.Option(help="simulate the LiDAR and localize the chair on the hall map")] = True,
     timeout_s: Annotated[float, typer.Option(help="give up after this long (0: trials x 30 s)")] = 0.0,
 ) -> None:
     """The simulated match in real time: world, six rendering rigs, fusion, strategizer and drivers, each its own
@@ -84,6 +84,9 @@ def sim(  # noqa: PLR0917 - typer options
     folder.mkdir(parents=True, exist_ok=True)
     cfg = MatchConfig(scenario=scen, trials=trials, seed=seed, vision="images", resolution=resolution.upper(),  # type: ignore[arg-type]
                       with_lidar=lidar)
+    # Twelve processes on two cores deliver a message in 5-100 ms (a court's onboard computer: ~1 ms):
+    # the arm's commands start this far ahead so that they reach the driver before their start.
+    cfg.overrides.setdefault("strategizer", {})["command_lead_ms"] = 80.0
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     keys = Keys(cfg.robot)
     log = TrialLog(px)
