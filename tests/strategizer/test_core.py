@@ -229,3 +229,19 @@ def test_in_the_swing_only_shoulder_pitch_is_retargeted_to_the_newly_known_heigh
             assert t_meet < t_c - 0.01 and across < most
         else:  # uncorrected: a ball early by 30 ms would have met the racket's edge
             assert across > 0.05
+
+
+def test_a_low_prediction_within_its_uncertainty_is_planned_at_the_minimum_height() -> None:
+    """Before the bounce the height is uncertain by 10-15 cm: a ball predicted a little below the
+    minimum gets the chair and arm ready at the minimum; a certain one is refused."""
+    from esther_shared.robot import MIN_CONTACT_HEIGHT_M
+
+    vague = pred(1.0, z=MIN_CONTACT_HEIGHT_M - 0.05, confident=False).model_copy(
+        update={"covariance": ((0.0, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.1**2)), "t_cross_std": 0.05})
+    out = core().on_prediction(vague, 1.0)
+    assert out.plan is not None and out.plan.status == s.PlanStatus.PLANNED
+    assert out.plan.contact_point[2] == pytest.approx(MIN_CONTACT_HEIGHT_M)
+    sure = pred(1.0, z=MIN_CONTACT_HEIGHT_M - 0.05)
+    refused = core().on_prediction(sure, 1.0)
+    assert refused.plan is not None and refused.plan.status == s.PlanStatus.REFUSED
+    assert "below the minimum" in refused.plan.reason

@@ -241,7 +241,11 @@ class StrategizerCore:
         a = self.active
         frozen = a is not None and a.flight_id == msg.flight_id and a.contact is not None and a.frozen
         ic = self.cfg.intercept
-        c = plan_contact(np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross, self.flight_chair_x, ic)
+        # Before the swing a low prediction within two of its sigmas of the minimum is planned at the
+        # minimum (the chair and arm get ready; the swing's correction meets the true height later).
+        slack = 0.0 if frozen else 2.0 * math.sqrt(max(msg.covariance[2][2], 0.0))
+        c = plan_contact(np.asarray(msg.point), np.asarray(msg.velocity), msg.t_cross, self.flight_chair_x, ic,
+                         height_slack_m=slack)
         if not c.ok:
             if not frozen:
                 self._refuse(now, msg, c.reason, out)
@@ -429,6 +433,9 @@ class StrategizerCore:
             J2 = (face(t_m, dq2 + 1e-4).centre - f0.centre) / 1e-4
             dq2 += float(J2 @ miss) / float(J2 @ J2)
         lo, hi = shoulder_pitch_range(self.shape, self.cfg.intercept)
+        q2_floor, _ = solve_shoulder_pitch(self.cfg.intercept.min_height_m, self.shape, self.cfg.intercept)
+        if q2_floor is not None:  # never below the minimum contact height (pitch grows downward)
+            hi = min(hi, q2_floor - v_c * (t_m - c.t_contact))
         q2 = min(max(q2c + dq2, lo), hi)
         if abs(q2 - q2c) < self.cfg.height_min_change_rad:
             return

@@ -223,8 +223,14 @@ def aim_face(q_c: F64, chair: tuple[float, float, float], v_ball: F64, cfg: Inte
     return out, V, best
 
 
-def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg: InterceptConfig) -> Contact:
-    """Contact on the ball's path near the crossing, for a chair kept at x = ``chair_x``."""
+def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg: InterceptConfig, *,
+                 height_slack_m: float = 0.0) -> Contact:
+    """Contact on the ball's path near the crossing, for a chair kept at x = ``chair_x``.
+
+    ``height_slack_m``: a contact this much below the minimum height is planned at the minimum
+    instead of refused (a prediction before the bounce, uncertain by that much: the swing's
+    correction meets the height the bounce reveals, and never goes below the minimum either).
+    """
     shape = cfg.shape
     yaw = cfg.chair_yaw_rad
     Rz = rot_z(yaw)
@@ -244,9 +250,9 @@ def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg:
         # Height sets pitch, pitch sets the racket's x, x sets the ball's height there: a fixed
         # point, reached to 0.1 mm (a steep ball needs more than a few rounds).
         for _ in range(12):
-            if p[2] < cfg.min_height_m:
+            if p[2] < cfg.min_height_m - height_slack_m:
                 return _refused(f"contact height {p[2]:.2f} m below the minimum {cfg.min_height_m:.3f} m", p, v, t)
-            q2, why = solve_shoulder_pitch(float(p[2]), shape, cfg)
+            q2, why = solve_shoulder_pitch(max(float(p[2]), cfg.min_height_m), shape, cfg)
             if q2 is None:
                 return _refused(why, p, v, t)
             p_c = Rz @ centre_in_chair(shape, q1, q2)
@@ -255,6 +261,9 @@ def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg:
             if abs(float(p[2]) - z_was) < 1e-4:
                 break
         assert q2 is not None
+        if p[2] < cfg.min_height_m:  # within the slack: planned at the minimum
+            p = p.copy()
+            p[2] = cfg.min_height_m
         chair = (chair_x, float(p[1] - p_c[1]), yaw)
         q_c, V, v_out = aim_face(contact_q(shape, q1, q2), chair, v, cfg)
         if outer == 0:
