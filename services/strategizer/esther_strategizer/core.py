@@ -254,8 +254,8 @@ class StrategizerCore:
         if frozen:
             if goal_ok:
                 self._maybe_goal(now, c, msg.flight_id, out)
-            assert a is not None
-            if a.triggered and now < a.contact.t_contact - self.cfg.swing_cutoff_s:  # type: ignore[union-attr]
+            if a is not None and a.contact is not None and a.triggered and \
+                    now < a.contact.t_contact - self.cfg.swing_cutoff_s:
                 self._correct_height(now, msg, a, out)
             return out
         # Can the chair be there in time?
