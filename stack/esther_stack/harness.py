@@ -60,6 +60,25 @@ class Harness:
         self.nodes.append(attached)
         return attached.node  # type: ignore[return-value]
 
+    def attached(self, node: Node) -> Attached:
+        """The wiring (context, clock, bus) of a node this harness started."""
+        for a in self.nodes:
+            if a.node is node:
+                return a
+        raise KeyError(f"{type(node).__name__} is not in this harness")
+
+    def remove(self, node: Node) -> None:
+        """Stop one node as if its process died: its timers stop, its subscriptions and liveliness
+        token go, messages still in flight to it are not delivered, and anything a leftover timer
+        of it publishes goes to a network of its own. ``add`` starts a fresh one."""
+        a = self.attached(node)
+        a.stop()
+        bus = a.ctx.bus
+        bus.close()
+        if isinstance(bus, MemoryBus):
+            bus.net = MemoryNetwork()
+        self.nodes.remove(a)
+
     def stop(self) -> None:
         for a in reversed(self.nodes):
             a.stop()
