@@ -168,7 +168,11 @@ def test_device_camera_on_a_capture_thread_drops_stale_frames_and_reopens(
         def read(self) -> tuple[bool, Any]:
             self.reads += 1
             time.sleep(0.002)
-            return (True, frame) if self.reads <= 40 else (False, None)
+            if self.reads > 40:
+                return False, None
+            out = frame.copy()
+            out[0, 0, 0] = self.reads % 256  # a sensor's noise: no two frames alike (a repeat is a frozen camera)
+            return True, out
 
         def release(self) -> None:
             pass

@@ -28,5 +28,5 @@ def make_camera(settings: CameraRigSettings, clock: Clock, base_dir: Path | None
     if isinstance(cam, SimCameraSettings):
         from esther_camera_rig.sim_camera import SimCamera
 
-        return SimCamera(cam, rig_id=cam.rig or settings.instance)
+        return SimCamera(cam, rig_id=cam.rig or settings.instance, clock=clock)
     raise TypeError(f"unknown camera settings {type(cam).__name__}")

@@ -4,7 +4,9 @@ Timer-paced cameras (replay, simulation) are grabbed on the node's scheduler at 
 which keeps the harness deterministic; device cameras (UVC) block in grab() and are read on a
 capture thread that keeps only the newest frame (an overwritten frame counts as dropped). A
 camera that fails is closed and reopened with exponential back-off; a bad calibration or
-extrinsics file leaves the node up, reporting the file and field in its health, retrying.
+extrinsics file leaves the node up, reporting the file and field in its health, retrying. A frame
+identical to the previous one (a frozen camera: sensor noise makes real frames differ) is never
+detected on; the rig reports itself frozen and reopens the camera if the freeze lasts.
 """
 
 from __future__ import annotations
@@ -97,6 +99,9 @@ class CameraRigNode(Node):
         self.frames = 0
         self.dropped = 0
         self.reopens = 0
+        self.frozen = 0  # repeated frames seen (never detected on)
+        self._repeats = 0
+        self._last_sig: bytes | None = None
         self.last_error = ""
         self.state = "starting"
         self._backoff_s = self.s.reopen_initial_s
@@ -253,6 +258,8 @@ class CameraRigNode(Node):
         det = self.detector
         if det is None:
             return
+        if self._is_repeat(frame):
+            return
         self.frames += 1
         self._frame_times.append(self.ctx.clock.now())
         res = det.process(frame.left, frame.right, frame.stamp)
@@ -260,6 +267,28 @@ class CameraRigNode(Node):
             return
         self._pub.put(detection_message(self.rig_id, frame.seq, frame.stamp, res, self.ctx.clock.now()))
         self.published += 1
+
+    def _is_repeat(self, frame: StereoFrame) -> bool:
+        """Whether the frame repeats the last one's pixels (a sparse sample of both eyes). A uniform
+        frame (a capped lens, a test pattern) has no noise to tell by and no ball to find: never a repeat."""
+        left = frame.left[::7, ::7]
+        sig = left.tobytes() + frame.right[::7, ::7].tobytes()
+        if sig != self._last_sig or left.min() == left.max():
+            self._last_sig = sig
+            self._repeats = 0
+            if self.state == "camera frozen":
+                self.state = "running"
+            return False
+        self.frozen += 1
+        self._repeats += 1
+        if self.state == "running":
+            self.state = "camera frozen"
+            self.last_error = f"camera frozen: frame {frame.seq} repeats the last one's pixels"
+            self.ctx.log.warning("%s", self.last_error)
+        if self._repeats >= self.s.frozen_reopen_frames:
+            self._repeats = 0
+            self._fail("camera", CameraError(f"frozen for {self.s.frozen_reopen_frames} frames"))
+        return True
 
     # --- health
     def rate_hz(self) -> float:
@@ -283,6 +312,8 @@ class CameraRigNode(Node):
         stale = getattr(self.camera, "stale_frames", None)
         if stale:
             summary += f", {stale} with stale truth"
+        if self.frozen:
+            summary += f", {self.frozen} frozen"
         return Health(
             stamp=self.ctx.clock.now(), service=self.ctx.service, instance=self.ctx.instance, level=level,
             summary=summary[:200], last_error=(self.last_error or base.last_error)[:500],

@@ -84,3 +84,7 @@ class CameraRigSettings(ServiceSettings):
     reopen_max_s: float = Field(default=8.0, gt=0.0)
     # No frame for this long from a device camera counts as a stall (3 frames at 25 fps).
     stall_timeout_ms: float = Field(default=120.0, gt=0.0)
+    # A sensor's noise makes two frames never identical: a repeat is a frozen camera (a stalled
+    # driver buffer handed out again), never detected on; this many in a row (1 s at 25 fps)
+    # and the camera is closed and reopened.
+    frozen_reopen_frames: int = Field(default=25, ge=1)

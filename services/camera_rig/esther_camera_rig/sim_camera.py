@@ -9,6 +9,12 @@ the frame shows what the world says, with an honest, earlier capture stamp (its 
 shows up as capture-to-detection time), rather than a court without the ball. The ball's path inside the exposure is
 interpolated between truth samples (ballistic from the nearest earlier one when the next has
 not arrived), so motion blur follows the true path.
+
+The rig's clock may be off the court's (the harness gives a rig an ``OffsetClock``): the sensor
+exposes at true court time and the rig stamps the frame with its own clock, so a rig whose clock
+runs ``offset_s`` ahead stamps every frame ``offset_s`` late, as on a court. ``inject_fault``
+makes the camera freeze (the last frame again, with new stamps, as a stalled driver buffer) or
+vanish (unplugged: grab and connect fail) for fault-injection tests.
 """
 
 from __future__ import annotations
@@ -22,8 +28,15 @@ from typing import ClassVar, Literal
 import cv2
 import numpy as np
 
-from esther_camera_rig.camera import CameraError, StereoCamera, StereoFrame, split_side_by_side
+from esther_camera_rig.camera import (
+    CameraDisconnectedError,
+    CameraError,
+    StereoCamera,
+    StereoFrame,
+    split_side_by_side,
+)
 from esther_camera_rig.settings import SimCameraSettings
+from esther_shared.clock import Clock
 from esther_shared.court import GRAVITY_MPS2
 from esther_shared.geometry import Pose
 from esther_shared.schemas import SimTruth
@@ -45,9 +58,12 @@ def person_walking(t: float) -> tuple[float, float]:
 class SimCamera(StereoCamera):
     pacing: ClassVar[Literal["device", "timer"]] = "timer"
 
-    def __init__(self, settings: SimCameraSettings, rig_id: str, seed: int = 0) -> None:
+    def __init__(self, settings: SimCameraSettings, rig_id: str, seed: int = 0, clock: Clock | None = None) -> None:
         super().__init__(settings.resolution, settings.fps)
         self.settings = settings
+        self.clock = clock
+        self.fault: Literal["frozen", "unplugged"] | None = None
+        self._last_frame: StereoFrame | None = None
         try:
             rigs = render.load_rigs(settings.layout)
         except (OSError, ValueError) as exc:
@@ -121,8 +137,21 @@ class SimCamera(StereoCamera):
             return p0, False
         return p0 + v0 * dt + 0.5 * _G * dt * dt, vis
 
+    # --- faults
+    def inject_fault(self, fault: Literal["frozen", "unplugged"] | None) -> None:
+        """Start a fault (None ends it): ``frozen`` repeats the last frame's pixels under new
+        stamps and sequence numbers; ``unplugged`` fails every grab and connect."""
+        self.fault = fault
+        self._last_frame = None
+
+    def clock_offset_s(self) -> float:
+        """How far the rig's clock runs ahead of the court's (an OffsetClock's offset; else 0)."""
+        return float(getattr(self.clock, "offset_s", 0.0))
+
     # --- camera
     def connect(self) -> None:
+        if self.fault == "unplugged":
+            raise CameraError(f"rig {self.rig.id}: no ZED on the USB bus (unplugged)")
         if self.renderer is None:
             # The node detects on a frame before it grabs the next: the renderer's own buffers do.
             self.renderer = render.StereoRenderer(self.rig, self.resolution, seed=self.seed, reuse_frames=True,
@@ -157,6 +186,16 @@ class SimCamera(StereoCamera):
         if t_request is None:
             raise CameraError("a simulated camera captures at a court time: pass t_request")
         assert self.renderer is not None
+        if self.fault == "unplugged":
+            self._connected = False
+            raise CameraDisconnectedError(f"rig {self.rig.id}: the camera is gone (unplugged)")
+        offset = self.clock_offset_s()
+        if self.fault == "frozen" and self._last_frame is not None:
+            last = self._last_frame
+            self._seq += 1
+            return StereoFrame(last.left, last.right, t_request - self.settings.exposure_ms / 2000.0, self._seq,
+                               last.exposure_ms)
+        t_request -= offset  # the court time the sensor exposes at
         exp_s = self.settings.exposure_ms / 1000.0
         t_end = t_request
         if self._truth:
@@ -173,4 +212,7 @@ class SimCamera(StereoCamera):
             self.ball_frames += 1
         left, right = split_side_by_side(frame)
         self._seq += 1
-        return StereoFrame(left, right, t_capture, self._seq, self.settings.exposure_ms)
+        out = StereoFrame(left, right, t_capture + offset, self._seq, self.settings.exposure_ms)
+        if self.fault == "frozen":  # the frame the camera will go on repeating (its buffers are reused)
+            self._last_frame = StereoFrame(left.copy(), right.copy(), out.stamp, out.seq, out.exposure_ms)
+        return out
