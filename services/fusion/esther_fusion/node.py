@@ -1,4 +1,9 @@
-"""FusionNode: detections in, ball state and hitting-plane prediction out at a fixed rate."""
+"""FusionNode: detections in, ball state and hitting-plane prediction out at a fixed rate.
+
+It also watches the rigs (rigwatch.py): their liveliness, their health and their clocks. A rig
+lost, in error or with its clock compensated makes the fusion's health degraded, published at
+once when that changes (and once a second as always).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,7 @@ from typing import ClassVar
 import numpy as np
 
 from esther_fusion.dynamics import deriv
+from esther_fusion.rigwatch import RigWatch
 from esther_fusion.settings import FusionSettings
 from esther_fusion.tracker import Fix, Fusion
 from esther_shared import schemas as s
@@ -28,8 +34,8 @@ def _vec3(v: np.ndarray) -> s.Vec3:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def fix_of(msg: s.BallDetection) -> Fix:
-    return Fix(msg.rig_id, msg.seq, msg.stamp, np.array(msg.position, dtype=float),
+def fix_of(msg: s.BallDetection, stamp: float | None = None) -> Fix:
+    return Fix(msg.rig_id, msg.seq, msg.stamp if stamp is None else stamp, np.array(msg.position, dtype=float),
                np.array(msg.covariance, dtype=float), msg.depth)
 
 
@@ -85,6 +91,8 @@ class FusionNode(Node):
         self.plane_x = settings.plane_x_m
         self.rig_mismatch = 0
         self.future = 0
+        self.watch = RigWatch(settings.rig_watch.config())
+        self._watch_text = ""
 
     def start(self) -> None:
         k = self.ctx.keys
@@ -94,6 +102,43 @@ class FusionNode(Node):
         bus.subscribe(k.all_detections, self.on_detection)
         bus.subscribe(k.hit_plane, self.on_hit_plane, latest_only=True)
         self.ctx.scheduler.call_every(1.0 / self.cfg.output_rate_hz, self.tick)
+        self._health_pub = bus.publisher(k.health(self.ctx.service, self.ctx.instance))
+        bus.subscribe(k.all_health, self.on_health)
+        bus.watch_alive(f"{k.root}/alive/camera_rig/*", self.on_alive)
+        self.ctx.scheduler.call_every(0.25, self.check_rigs)
+
+    def on_health(self, msg: s.Health, key: str) -> None:
+        if msg.service == "camera_rig":
+            self.watch.on_health(msg.instance, self.ctx.clock.now(),
+                                 (msg.last_error or msg.summary) if msg.level == s.HealthLevel.ERROR else "")
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        got = self.ctx.keys.parse_alive(key)
+        if got is not None:
+            self.watch.on_alive(got[1], alive, self.ctx.clock.now())
+
+    def check_rigs(self) -> None:
+        """Publish the health at once when the rigs' picture changes (lost, back, in error)."""
+        _, text = self.watch.status(self.ctx.clock.now())
+        if text != self._watch_text:
+            if self._watch_text:
+                self.ctx.log.warning("rigs: %s", text)
+            self._watch_text = text
+            self._health_pub.put(self.health())
+
+    def _clock_sample(self, fix: Fix) -> None:
+        """The fix's residual against the fused track (before the fix joins it), for the clock check."""
+        tr = self.fusion.track
+        if tr is None or tr.detections < 15:
+            return
+        x = tr.g.x
+        dt = fix.stamp - tr.t
+        p = x[:3] + x[3:6] * dt + 0.5 * deriv(x, self.fusion.model)[3:6] * dt * dt
+        if min(float(x[2]), float(p[2])) < 0.2:  # a bounce may lie in between
+            return
+        if self.watch.on_residual(fix.rig_id, dt, fix.z - p, x[3:6]):
+            self.ctx.log.warning("rig %s clock %+.1f ms off the others': compensated", fix.rig_id,
+                                 1e3 * self.watch.rig(fix.rig_id).offset_s)
 
     def on_hit_plane(self, msg: s.HitPlane, key: str) -> None:
         self.plane_x = msg.plane_x
@@ -105,7 +150,10 @@ class FusionNode(Node):
         if msg.stamp > self.ctx.clock.now() + self.cfg.max_future_s:
             self.future += 1
             return
-        self.fusion.ingest(fix_of(msg))
+        fix = fix_of(msg, self.watch.corrected_stamp(msg.rig_id, msg.stamp))
+        self._clock_sample(fix)
+        if self.fusion.ingest(fix):
+            self.watch.on_accepted(msg.rig_id, self.ctx.clock.now())
 
     def tick(self) -> None:
         now = self.ctx.clock.now()
@@ -124,7 +172,10 @@ class FusionNode(Node):
     def health(self) -> s.Health:
         h = super().health()
         c, k = self.fusion.counts, self.fusion.state.counters
-        summary = (f"fused {k.fused} gated {k.gated} invalid {c.invalid} dup {c.duplicate} old {c.too_old} "
+        degraded, rigs = self.watch.status(self.ctx.clock.now())
+        if degraded and h.level == s.HealthLevel.OK:
+            h = h.model_copy(update={"level": s.HealthLevel.DEGRADED})
+        summary = (f"{rigs}; fused {k.fused} gated {k.gated} invalid {c.invalid} dup {c.duplicate} old {c.too_old} "
                    f"late {c.late} rig_mismatch {self.rig_mismatch} future {self.future} "
                    f"flights {self.fusion.state.flights} lost {k.tracks_lost} contacts {k.contacts}"
                    + (f"; {self.fusion.learner.short()}" if self.fusion.learner is not None else ""))

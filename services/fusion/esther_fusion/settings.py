@@ -7,6 +7,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from esther_fusion.bounce_learn import BounceLearnConfig
 from esther_fusion.dynamics import BallModel
 from esther_fusion.ekf import NoiseModel
+from esther_fusion.rigwatch import RigWatchConfig
 from esther_fusion.tracker import CHI2_3_999, Limits, TrackerConfig
 from esther_shared.node import ServiceSettings
 
@@ -14,6 +15,7 @@ _D = BallModel()
 _N = NoiseModel()
 _T = TrackerConfig()
 _B = BounceLearnConfig()
+_W = RigWatchConfig()
 
 
 class ModelSettings(BaseModel):
@@ -109,6 +111,31 @@ class BounceLearnSettings(BaseModel):
                                  velocity_std_mps=self.velocity_std_mps, outlier_sigma=self.outlier_sigma)
 
 
+class RigWatchSettings(BaseModel):
+    """Missing, unhealthy and clock-offset rigs (rigwatch.py says how)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # Rigs report health once a second: three missed reports (5% loss: one in 8000) is a lost rig.
+    silent_s: float = Field(default=_W.silent_s, gt=0.0, le=60.0)
+    # Offsets show along the velocity: a slow ball says little (20 ms at 3 m/s is 6 cm).
+    min_speed_mps: float = Field(default=_W.min_speed_mps, ge=0.0)
+    max_dt_s: float = Field(default=_W.max_dt_s, gt=0.0, le=1.0)
+    max_residual_m: float = Field(default=_W.max_residual_m, gt=0.0)
+    # ~1-2 flights of one rig; the median of 40 is good to ~1.5 ms.
+    offset_min_samples: int = Field(default=_W.offset_min_samples, ge=5)
+    offset_window: int = Field(default=_W.offset_window, ge=5)
+    # chrony keeps rigs within a few ms (the fusion's rig_clock_std_s covers them): 8 ms is a broken sync.
+    offset_threshold_s: float = Field(default=_W.offset_threshold_s, gt=0.0, le=1.0)
+    compensate: bool = _W.compensate
+
+    def config(self) -> RigWatchConfig:
+        return RigWatchConfig(silent_s=self.silent_s, min_speed_mps=self.min_speed_mps, max_dt_s=self.max_dt_s,
+                              max_residual_m=self.max_residual_m, offset_min_samples=self.offset_min_samples,
+                              offset_window=max(self.offset_window, self.offset_min_samples),
+                              offset_threshold_s=self.offset_threshold_s, compensate=self.compensate)
+
+
 class FusionSettings(ServiceSettings):
     # The paper's 100 Hz: the strategizer replans at this rate until a few ms before contact.
     output_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
@@ -123,6 +150,7 @@ class FusionSettings(ServiceSettings):
     model: ModelSettings = Field(default_factory=ModelSettings)
     track: TrackSettings = Field(default_factory=TrackSettings)
     bounce_learning: BounceLearnSettings = Field(default_factory=BounceLearnSettings)
+    rig_watch: RigWatchSettings = Field(default_factory=RigWatchSettings)
     limits_x_m: tuple[float, float] = Limits().x_range_m
     limits_y_m: tuple[float, float] = Limits().y_range_m
     limits_z_m: tuple[float, float] = Limits().z_range_m
