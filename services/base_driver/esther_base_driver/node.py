@@ -112,6 +112,11 @@ class BaseDriverSettings(ServiceSettings):
     lidar: LidarSettings = Field(default_factory=LidarSettings)
     # The IMU of the simulated court arrives on the bus (keys.sim_chair_imu).
     use_sim_imu: bool = True
+    # An IMU sample beyond a MEMS IMU's full scale (+-2000 deg/s, +-16 g) or stamped ahead of the
+    # court clock is corrupt: fused, it would blow the filter up or stop it accepting anything else.
+    imu_max_gyro_rps: float = Field(default=35.0, gt=0.0)
+    imu_max_accel_mps2: float = Field(default=160.0, gt=0.0)
+    imu_max_lead_ms: float = Field(default=50.0, ge=0.0)
     initial_x: float = 0.0
     initial_y: float = 0.0
     initial_yaw: float = 0.0
@@ -165,6 +170,7 @@ class BaseDriverNode(Node):
         self.link_error = ""
         self.link: McuLink | None = None
         self.rejected_goals = 0
+        self.imu_refused = 0  # samples out of the sensor's range or from the future
         self.lidar_odom = None
         self.map_loc: MapLocalizer | None = None
         self._gated: list[tuple[float, float, float]] = []  # gated-out fixes minus the filter's pose
@@ -188,6 +194,10 @@ class BaseDriverNode(Node):
         ctx.bus.subscribe(k.estop, self.on_estop)
         ctx.bus.subscribe(k.estop_release, self.on_estop_release)
         ctx.bus.serve(k.mode_request, self.on_mode_request)
+        # Autonomy follows the strategizer's liveliness: its token vanishes when it dies and when this
+        # driver loses the router (every remote token goes with the session's router).
+        self.planners: set[str] = set()
+        ctx.bus.watch_alive(f"{k.root}/alive/strategizer/*", self.on_planner_alive)
         if st.use_sim_imu:
             ctx.bus.subscribe(k.sim_chair_imu, self.on_imu)
         if st.lidar.enabled:
@@ -240,6 +250,12 @@ class BaseDriverNode(Node):
     def on_imu(self, msg: s.ImuSample, key: str) -> None:
         if msg.stamp + 0.05 < self.ekf.t:
             return  # far older than the filter: a replayed or reordered sample
+        st = self.st
+        if ((msg.stamp - self.ctx.clock.now()) * 1e3 > st.imu_max_lead_ms
+                or max(abs(v) for v in msg.gyro) > st.imu_max_gyro_rps
+                or max(abs(v) for v in msg.accel) > st.imu_max_accel_mps2):
+            self.imu_refused += 1
+            return
         self.ekf.imu(max(msg.stamp, self.ekf.t), msg.gyro[2], msg.accel[0])
 
     def on_scan(self, msg: s.LidarScan, key: str) -> None:
@@ -299,6 +315,17 @@ class BaseDriverNode(Node):
                 self.ctx.log.warning("map localization relocked: the filter was %.1f cm off",
                                      100 * math.hypot(d[-1, 0], d[-1, 1]))
                 self._gated = []
+
+    def on_planner_alive(self, key: str, alive: bool) -> None:
+        """No strategizer left (its process, or the bus, lost): leave autonomy; a new request is needed."""
+        if alive:
+            self.planners.add(key)
+            return
+        self.planners.discard(key)
+        if not self.planners and self.requested == s.RobotMode.AUTONOMOUS:
+            self.requested = s.RobotMode.IDLE
+            self.ctx.log.warning("strategizer gone (its process or the router): leaving autonomous mode")
+            self._update_mode("bus", "strategizer lost (process or router)")
 
     def on_estop(self, msg: s.EStop, key: str) -> None:
         if msg.engaged:
@@ -454,6 +481,7 @@ class BaseDriverNode(Node):
         now = self.ctx.clock.now()
         self._poll(now)
         self.ekf.predict(now)
+        self._check_localization(now)
         self._update_mode()
         dt = 1.0 / self.st.control_rate_hz
         if self.mode != s.RobotMode.AUTONOMOUS:
@@ -476,6 +504,17 @@ class BaseDriverNode(Node):
             ref = self.planner.step(pose, goal, dt, travel_limit_m=limit)
             left, right = self._feedforward(prev, ref, dt)
         self._send(left, right)
+
+    def _check_localization(self, now: float, x: np.ndarray | None = None, P3: np.ndarray | None = None) -> bool:
+        """False (and the filter reset) if the estimate is not finite: never plan or publish from it."""
+        if x is None or P3 is None:
+            x, P3 = self.ekf.x, self.ekf.P[:3, :3]
+        if np.isfinite(x[:5]).all() and np.isfinite(P3).all():
+            return True
+        self.ctx.log.error("localization diverged: resetting at the last finite pose")
+        self.ekf = BaseEkf(self.ekf_params, (self.st.initial_x, self.st.initial_y, self.st.initial_yaw), now,
+                           self._pose_sigma())
+        return False
 
     def _feedforward(self, prev: tuple[float, float], ref: tuple[float, float], dt: float) -> tuple[float, float]:
         """Commands that bring a first-order velocity loop from ``prev`` to ``ref`` in one tick.
@@ -503,10 +542,7 @@ class BaseDriverNode(Node):
         if self.blocked:
             faults.append("path_blocked")
         vals = [float(v) for v in x[:5]]
-        if not all(math.isfinite(v) for v in vals) or not np.isfinite(P3).all():
-            self.ctx.log.error("localization diverged: resetting at the last finite pose")
-            self.ekf = BaseEkf(self.ekf_params, (self.st.initial_x, self.st.initial_y, self.st.initial_yaw), now,
-                               self._pose_sigma())
+        if not self._check_localization(now, x, P3):
             return
         self.pub_state.put(s.BaseState(
             stamp=now, x=vals[0], y=vals[1], yaw=vals[2], v=vals[3], omega=vals[4],
