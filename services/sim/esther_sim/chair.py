@@ -195,6 +195,10 @@ class ChairPlant:
             self.state.t = t  # exact, no accumulated rounding
         return self.state
 
+    def setpoint_stale(self, t: float) -> bool:
+        """True while the ODrive watchdog holds the motors at zero (no setpoint for its timeout)."""
+        return self._stale_by(t)
+
     def _stale_by(self, t: float) -> bool:
         timeout = self.params.watchdog_timeout_s
         return timeout is not None and self._command_t is not None and t - self._command_t > timeout

@@ -58,11 +58,32 @@ class WorldNode(Node):
         self.ctx.bus.subscribe(k.sim_chair_motor, lambda m, key: self.world.on_chair_motor(m))
         self.ctx.bus.subscribe(k.sim_arm_setpoint, lambda m, key: self.world.on_arm_setpoint(m, self.ctx.clock.now()))
         self.ctx.bus.subscribe(k.mode, lambda m, key: self.world.on_mode(m, self.ctx.clock.now()))
+        self._motors_stale = False
+        self._rest_logged = True
         self.ctx.scheduler.call_every(1.0 / st.tick_rate_hz, self.tick)
 
     def tick(self) -> None:
-        for name, msg in self.world.advance(self.ctx.clock.now()).messages:
+        now = self.ctx.clock.now()
+        for name, msg in self.world.advance(now).messages:
             self.pubs[name].put(msg)
+        self._watch_motors(now)
+
+    def _watch_motors(self, now: float) -> None:
+        """Log the chair's ODrive watchdog and the chair at rest after it: when the motor setpoints stop
+        (the base driver or the bus lost) the bus cannot tell, so the log is the record."""
+        chair = self.world.chair
+        stale = chair.setpoint_stale(now)
+        if stale != self._motors_stale:
+            self._motors_stale = stale
+            self._rest_logged = not stale
+            if stale:
+                self.ctx.log.warning("chair motors: no setpoint for the ODrive watchdog's time, motors to zero "
+                                     "(chair at %.2f m/s)", chair.state.v)
+            else:
+                self.ctx.log.info("chair motors: setpoints again")
+        if stale and not self._rest_logged and abs(chair.state.v) < 0.01 and abs(chair.state.omega) < 0.01:
+            self._rest_logged = True
+            self.ctx.log.warning("chair at rest after the ODrive watchdog")
 
     @property
     def done(self) -> bool:
