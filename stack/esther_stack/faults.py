@@ -162,12 +162,15 @@ class FaultedMatch:
             self.obs.unsafe.append(f"{self.h.now:.2f} s arm fault: {msg.reason[:80]}")
 
     # --- running
-    def run(self) -> FaultedMatch:
+    def run(self, tail_s: float = 0.0) -> FaultedMatch:
+        """Until the last outcome (and ``tail_s`` more: to see a fault that ends with it recover)."""
         cfg = self.cfg
         limit = cfg.first_launch_s + cfg.trials * 30.0 + 10.0
         t0 = time.perf_counter()
         while self.h.now < limit and not self.m.world.done:
             self.h.run_for(0.5)
+        if tail_s > 0.0:
+            self.h.run_for(tail_s)
         self.m.wall_s = time.perf_counter() - t0
         self.h.stop()
         return self
@@ -215,24 +218,29 @@ def _unsafe_note(fm: FaultedMatch) -> str:
 # The scenarios
 
 
-def rig_restart(cfg: MatchConfig, clean: Clean | None = None, rig: str | None = None) -> FaultResult:
-    """One rig killed at ~1/3 of the match and a fresh one started at ~2/3."""
+def rig_restart(cfg: MatchConfig, clean: Clean | None = None, rig: str | None = None,
+                restart_after_s: float | None = None) -> FaultResult:
+    """One rig killed at ~1/3 of the match and a fresh one started at ~2/3 (or ``restart_after_s``
+    after the kill)."""
     rig = rig or (clean.most_useful(1)[0] if clean else "rig1")
     fm = FaultedMatch(cfg)
     k1, k2 = fault_window(cfg.trials)
     t: dict[str, float] = {}
     spare: list[RigSpare] = []
 
-    def kill() -> None:
-        t["kill"] = fm.h.now
-        spare.append(fm.kill_rig(rig))
-
     def restart() -> None:
         t["restart"] = fm.h.now
         fm.restart_rig(spare[0])
 
+    def kill() -> None:
+        t["kill"] = fm.h.now
+        spare.append(fm.kill_rig(rig))
+        if restart_after_s is not None:
+            fm.h.scheduler.call_later(restart_after_s, restart)
+
     fm.after_outcome(k1, kill)
-    fm.after_outcome(k2, restart)
+    if restart_after_s is None:
+        fm.after_outcome(k2, restart)
     fm.run()
     detect = recover = None
     accepted_after = 0
@@ -251,8 +259,9 @@ def rig_restart(cfg: MatchConfig, clean: Clean | None = None, rig: str | None = 
     ok_rate = _within(rate, clean)
     passed = (detect is not None and recover is not None and accepted_after > 0 and not fm.obs.unsafe
               and fm.trials_done == cfg.trials and ok_rate is not False)
+    when = f"trial {k2}" if restart_after_s is None else f"{restart_after_s:g} s"
     return FaultResult(
-        name="rig_restart", description=f"{rig} killed after trial {k1}, a fresh one started after trial {k2}",
+        name="rig_restart", description=f"{rig} killed after trial {k1}, a fresh one started after {when}",
         trials=fm.trials_done, success_rate=rate, clean_success_rate=clean.success_rate if clean else None,
         detect_s=detect, stop_s=None, recover_s=recover, passed=passed,
         criteria="the fusion reports the rig missing and fuses its detections again after the restart; "
@@ -394,9 +403,9 @@ def _last_estimate(fm: FaultedMatch, rig: str) -> float | None:
 
 
 def camera_faults(cfg: MatchConfig, clean: Clean | None = None, frozen: str | None = None,
-                  unplugged: str | None = None) -> FaultResult:
+                  unplugged: str | None = None, tail_s: float = 0.0) -> FaultResult:
     """One rig's camera frozen (the same frame again, new stamps) and another's unplugged, from ~1/3
-    to ~2/3 of the match."""
+    to ~2/3 of the match (with two trials: from the first outcome to the last, then ``tail_s``)."""
     ranked = clean.most_useful(2) if clean else ["rig1", "rig2"]
     frozen = frozen or ranked[0]
     unplugged = unplugged or next(r for r in ranked + list(RIG_IDS) if r != frozen)
@@ -416,7 +425,7 @@ def camera_faults(cfg: MatchConfig, clean: Clean | None = None, frozen: str | No
 
     fm.after_outcome(k1, start)
     fm.after_outcome(k2, end)
-    fm.run()
+    fm.run(tail_s)
     detect = recover = None
     phantom = -1
     notes = []

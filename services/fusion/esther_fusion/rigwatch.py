@@ -8,7 +8,8 @@ its residuals against the fused track lie along the velocity, ``r = -v * offset`
 ``-(r . v) / |v|^2``; the median of a rig's samples, less the median over the rigs, is its clock's
 offset to the others (the fused track leans a little toward the offset rig, the others' median
 does not). Past ``offset_threshold_s`` it is reported and compensated: the rig's later stamps are
-shifted back by the estimate, which goes on being refined the same way.
+shifted back by the estimate, which goes on being refined the same way (past ``refine_threshold_s``:
+the first estimate mixes samples from before a clock jump with samples after it).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class RigWatchConfig:
     offset_min_samples: int = 40
     offset_window: int = 120
     offset_threshold_s: float = 0.008
+    refine_threshold_s: float = 0.002
     compensate: bool = True
 
 
@@ -88,7 +90,8 @@ class RigWatch:
         if len(r.samples) < c.offset_min_samples:
             return False
         e = self.relative_offset(rig_id)
-        if e is None or abs(e) < c.offset_threshold_s or not c.compensate:
+        threshold = c.offset_threshold_s if r.offset_s == 0.0 else c.refine_threshold_s
+        if e is None or abs(e) < threshold or not c.compensate:
             return False
         r.offset_s += e
         r.samples.clear()

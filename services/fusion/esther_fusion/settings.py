@@ -127,13 +127,16 @@ class RigWatchSettings(BaseModel):
     offset_window: int = Field(default=_W.offset_window, ge=5)
     # chrony keeps rigs within a few ms (the fusion's rig_clock_std_s covers them): 8 ms is a broken sync.
     offset_threshold_s: float = Field(default=_W.offset_threshold_s, gt=0.0, le=1.0)
+    # A compensated rig's estimate is refined past this (the median of 40 is good to ~1.5 ms).
+    refine_threshold_s: float = Field(default=_W.refine_threshold_s, gt=0.0, le=1.0)
     compensate: bool = _W.compensate
 
     def config(self) -> RigWatchConfig:
         return RigWatchConfig(silent_s=self.silent_s, min_speed_mps=self.min_speed_mps, max_dt_s=self.max_dt_s,
                               max_residual_m=self.max_residual_m, offset_min_samples=self.offset_min_samples,
                               offset_window=max(self.offset_window, self.offset_min_samples),
-                              offset_threshold_s=self.offset_threshold_s, compensate=self.compensate)
+                              offset_threshold_s=self.offset_threshold_s,
+                              refine_threshold_s=self.refine_threshold_s, compensate=self.compensate)
 
 
 class FusionSettings(ServiceSettings):
