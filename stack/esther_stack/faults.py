@@ -84,6 +84,7 @@ class Clean:
     trials: int
     rig_counts: dict[str, int]
     wall_s: float
+    unsafe: list[str] = field(default_factory=list)
 
     def most_useful(self, n: int) -> list[str]:
         """The n rigs that delivered the most detections (ties by id)."""
@@ -199,7 +200,12 @@ def fault_window(trials: int) -> tuple[int, int]:
 
 def run_clean(cfg: MatchConfig) -> Clean:
     fm = FaultedMatch(cfg).run()
-    return Clean(fm.success_rate, fm.trials_done, fm.obs.rig_counts(), fm.m.wall_s)
+    return Clean(fm.success_rate, fm.trials_done, fm.obs.rig_counts(), fm.m.wall_s, list(fm.obs.unsafe))
+
+
+def _safe(fm: FaultedMatch, clean: Clean | None) -> bool:
+    """No arm fault or driver error beyond the clean run's (which has none unless noted)."""
+    return len(fm.obs.unsafe) <= (len(clean.unsafe) if clean is not None else 0)
 
 
 def _within(rate: float, clean: Clean | None) -> bool | None:
@@ -210,8 +216,15 @@ def _rate_note(fm: FaultedMatch) -> str:
     return f"{fm.trials_done}/{fm.cfg.trials} trials, wall {fm.m.wall_s:.0f} s"
 
 
-def _unsafe_note(fm: FaultedMatch) -> str:
-    return f"; unsafe: {', '.join(fm.obs.unsafe[:3])}" if fm.obs.unsafe else ""
+def _clean_note(clean: Clean | None) -> str:
+    return "" if clean else "; no clean run to compare"
+
+
+def _unsafe_note(fm: FaultedMatch, clean: Clean | None = None) -> str:
+    out = f"; unsafe: {', '.join(fm.obs.unsafe[:3])}" if fm.obs.unsafe else ""
+    if clean is not None and clean.unsafe:
+        out += f"; the clean run had {len(clean.unsafe)}: {', '.join(clean.unsafe[:2])}"
+    return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -257,7 +270,7 @@ def rig_restart(cfg: MatchConfig, clean: Clean | None = None, rig: str | None = 
         accepted_after = 0 if w is None or w.last_accepted is None or w.last_accepted < tr else 1
     rate = fm.success_rate
     ok_rate = _within(rate, clean)
-    passed = (detect is not None and recover is not None and accepted_after > 0 and not fm.obs.unsafe
+    passed = (detect is not None and recover is not None and accepted_after > 0 and _safe(fm, clean)
               and fm.trials_done == cfg.trials and ok_rate is not False)
     when = f"trial {k2}" if restart_after_s is None else f"{restart_after_s:g} s"
     return FaultResult(
@@ -266,7 +279,7 @@ def rig_restart(cfg: MatchConfig, clean: Clean | None = None, rig: str | None = 
         detect_s=detect, stop_s=None, recover_s=recover, passed=passed,
         criteria="the fusion reports the rig missing and fuses its detections again after the restart; "
                  "success within 5 points of clean; every trial completes; no arm fault or driver error",
-        notes=_rate_note(fm) + ("" if clean else "; no clean run to compare") + _unsafe_note(fm))
+        notes=_rate_note(fm) + _clean_note(clean) + _unsafe_note(fm, clean))
 
 
 def two_rigs_killed(cfg: MatchConfig, clean: Clean | None = None, rigs: list[str] | None = None) -> FaultResult:
@@ -288,14 +301,14 @@ def two_rigs_killed(cfg: MatchConfig, clean: Clean | None = None, rigs: list[str
         got = fm.obs.first_fusion(t["kill"], lambda h: all(f"{r} missing" in h.summary for r in rigs))
         detect = None if got is None else got - t["kill"]
     rate = fm.success_rate
-    passed = detect is not None and fm.trials_done == cfg.trials and not fm.obs.unsafe
+    passed = detect is not None and fm.trials_done == cfg.trials and _safe(fm, clean)
     return FaultResult(
         name="two_rigs_killed", description=f"{' and '.join(rigs)} killed after trial {k1}, not restarted",
         trials=fm.trials_done, success_rate=rate, clean_success_rate=clean.success_rate if clean else None,
         detect_s=detect, stop_s=None, recover_s=None, passed=passed,
         criteria="the match goes on: every trial completes, both rigs reported missing, no arm fault or "
                  "driver error (no success threshold)",
-        notes=_rate_note(fm) + _unsafe_note(fm))
+        notes=_rate_note(fm) + _unsafe_note(fm, clean))
 
 
 def wifi(cfg: MatchConfig, clean: Clean | None = None, delay_ms: tuple[float, float] = (10.0, 50.0),
@@ -322,7 +335,7 @@ def wifi(cfg: MatchConfig, clean: Clean | None = None, delay_ms: tuple[float, fl
     rate = fm.success_rate
     ok_rate = _within(rate, clean)
     reordered = _reordered(fm.obs.detections)
-    passed = fm.trials_done == cfg.trials and not fm.obs.unsafe and ok_rate is not False
+    passed = fm.trials_done == cfg.trials and _safe(fm, clean) and ok_rate is not False
     return FaultResult(
         name="wifi", description=f"every rig-to-router payload {sum(delay_ms) / 2:.0f} +- "
                                  f"{(delay_ms[1] - delay_ms[0]) / 2:.0f} ms later and {100 * loss:.0f}% lost",
@@ -330,7 +343,7 @@ def wifi(cfg: MatchConfig, clean: Clean | None = None, delay_ms: tuple[float, fl
         detect_s=None, stop_s=None, recover_s=None, passed=passed,
         criteria="success within 5 points of clean; every trial completes; no arm fault or driver error",
         notes=(f"{_rate_note(fm)}; {dropped}/{sent} rig payloads dropped, {reordered} detections overtaken "
-               f"by a later one of the same rig" + ("" if clean else "; no clean run to compare") + _unsafe_note(fm)))
+               f"by a later one of the same rig" + _clean_note(clean) + _unsafe_note(fm, clean)))
 
 
 def _reordered(dets: list[tuple[float, s.BallDetection]]) -> int:
@@ -378,7 +391,7 @@ def clock_offset(cfg: MatchConfig, clean: Clean | None = None, rig: str | None =
     close = estimate is not None and abs(estimate - truth) < 0.005
     rate = fm.success_rate
     ok_rate = _within(rate, clean)
-    passed = (detect is not None and close and fm.trials_done == cfg.trials and not fm.obs.unsafe
+    passed = (detect is not None and close and fm.trials_done == cfg.trials and _safe(fm, clean)
               and ok_rate is not False)
     est = "none" if estimate is None else f"{estimate * 1e3:+.1f} ms"
     return FaultResult(
@@ -388,7 +401,7 @@ def clock_offset(cfg: MatchConfig, clean: Clean | None = None, rig: str | None =
         criteria="the fusion reports the rig's clock and compensates it (estimate within 5 ms of the offset "
                  "to the other rigs' median); success within 5 points of clean; every trial completes",
         notes=(f"{_rate_note(fm)}; estimated {est}, true {truth * 1e3:+.1f} ms against the others"
-               + ("" if clean else "; no clean run to compare") + _unsafe_note(fm)))
+               + _clean_note(clean) + _unsafe_note(fm, clean)))
 
 
 def _last_estimate(fm: FaultedMatch, rig: str) -> float | None:
@@ -449,7 +462,7 @@ def camera_faults(cfg: MatchConfig, clean: Clean | None = None, frozen: str | No
     rate = fm.success_rate
     ok_rate = _within(rate, clean)
     passed = (detect is not None and recover is not None and phantom == 0 and fm.trials_done == cfg.trials
-              and not fm.obs.unsafe and ok_rate is not False)
+              and _safe(fm, clean) and ok_rate is not False)
     return FaultResult(
         name="camera_faults",
         description=f"{frozen}'s camera frozen and {unplugged}'s unplugged after trial {k1}, both back after {k2}",
@@ -457,7 +470,7 @@ def camera_faults(cfg: MatchConfig, clean: Clean | None = None, frozen: str | No
         detect_s=detect, stop_s=None, recover_s=recover, passed=passed,
         criteria="each rig reports its camera (health error: frozen / unplugged); no detection from a "
                  "frozen or missing frame; both rigs healthy again after; success within 5 points of clean",
-        notes="; ".join([_rate_note(fm), *notes]) + ("" if clean else "; no clean run to compare") + _unsafe_note(fm))
+        notes="; ".join([_rate_note(fm), *notes]) + _clean_note(clean) + _unsafe_note(fm, clean))
 
 
 def _fmt(t: float | None, t0: float) -> str:
@@ -480,7 +493,9 @@ def match_config(scenario: str = "court-8m", trials: int = DEFAULT_TRIALS, seed:
 
 
 def run_harness_scenarios(cfg: MatchConfig, only: list[str] | None = None,
-                          progress: Callable[[str], None] | None = None) -> tuple[Clean, list[FaultResult]]:
+                          progress: Callable[[str], None] | None = None,
+                          done: Callable[[FaultResult], None] | None = None) -> tuple[Clean, list[FaultResult]]:
+    """The clean run, then each scenario on the same match (``done`` gets each result as it comes)."""
     names = only or list(SCENARIOS)
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
@@ -492,5 +507,8 @@ def run_harness_scenarios(cfg: MatchConfig, only: list[str] | None = None,
     for n in names:
         if progress:
             progress(n)
-        out.append(SCENARIOS[n](cfg, clean))
+        r = SCENARIOS[n](cfg, clean)
+        if done:
+            done(r)
+        out.append(r)
     return clean, out

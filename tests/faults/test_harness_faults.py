@@ -172,8 +172,8 @@ def test_bench_faults_prints_the_table_and_writes_the_report(tmp_path: Path, mon
 
     seen: list[tuple[str, int, int]] = []
 
-    def fake_runs(cfg: faults.MatchConfig, only: list[str] | None, progress: object) -> tuple[faults.Clean,
-                                                                                              list[faults.FaultResult]]:
+    def fake_runs(cfg: faults.MatchConfig, only: list[str] | None, progress: object,
+                  done: object) -> tuple[faults.Clean, list[faults.FaultResult]]:
         seen.append((cfg.scenario, cfg.trials, cfg.seed))
         res = faults.FaultResult(name=(only or ["wifi"])[0], description="d", trials=cfg.trials, success_rate=0.9,
                                  clean_success_rate=0.93, detect_s=0.25, stop_s=None, recover_s=1.5, passed=True,

@@ -74,7 +74,20 @@ def bench_faults(  # noqa: PLR0917 - typer options
     def progress(name: str) -> None:
         typer.echo(f"  {name} ({trials} trials), {time.perf_counter() - t0:.0f} s", err=True)
 
-    clean, results = run_harness_scenarios(match_config(scenario, trials, seed), only or None, progress)
+    def done(r: FaultResult) -> None:
+        typer.echo(f"    {r.name}: {_pct(r.success_rate)} (clean {_pct(r.clean_success_rate)}), detect "
+                   f"{_s(r.detect_s)}, recover {_s(r.recover_s)}, {'pass' if r.passed else 'FAIL'}", err=True)
+        partial.append(r)
+        if json_out is not None:  # what is done so far, in case a long run is cut short
+            write(FaultReport(results=partial, seed=seed, scenario=scenario, wall_s=time.perf_counter() - t0))
+
+    def write(report: FaultReport) -> None:
+        assert json_out is not None
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(report.model_dump_json(indent=2))
+
+    partial: list[FaultResult] = []
+    clean, results = run_harness_scenarios(match_config(scenario, trials, seed), only or None, progress, done)
     notes = ""
     if live:
         progress("live scenarios")
@@ -89,5 +102,4 @@ def bench_faults(  # noqa: PLR0917 - typer options
         typer.echo(f"  {r.name}: {r.description}. {r.notes}")
     typer.echo(f"  wall time: {report.wall_s:.0f} s")
     if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(report.model_dump_json(indent=2))
+        write(report)
