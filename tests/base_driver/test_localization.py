@@ -95,3 +95,17 @@ def test_wheel_odometry_handles_int32_wrap_and_gaps() -> None:
     assert vl == pytest.approx(20 * odo.m_per_count / 0.004) and vr == 0.0
     assert odo.update(1.0, 0, 0) is None  # a gap: no speed from it
     assert math.isfinite(odo.m_per_count)
+
+
+def test_a_wheel_speed_spike_without_the_imu_is_refused() -> None:
+    """The IMU's samples are late (a loaded host) when the wheels report a jump no chair can make:
+    the filter keeps its speed rather than take the spike."""
+    ekf = BaseEkf(t=0.0)
+    t = 0.0
+    for _ in range(100):  # 0.4 s at 0.5 m/s, wheels only
+        t += 0.004
+        ekf.wheels(t, 0.5, 0.0, T)
+    assert ekf.x[3] == pytest.approx(0.5, abs=0.01)
+    ekf.wheels(t + 0.004, 9.0, 0.0, T)  # counts held through a gap, then all at once
+    assert ekf.wheel_rejected == 1 and ekf.slip_events == 1
+    assert ekf.x[3] == pytest.approx(0.5, abs=0.05)

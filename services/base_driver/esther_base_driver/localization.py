@@ -60,6 +60,9 @@ class EkfParams:
     slip_window_s: float = 0.1
     slip_accel_mps2: float = 0.15
     slip_hold_s: float = 0.1  # keep refusing wheel speeds this long after the last disagreement
+    # Without a live IMU to compare with, a wheel speed that changes faster than any chair can (its
+    # brakes: 1.6 m/s^2; a tyre spinning up on a wet floor: ~4) is a glitch or a slip all the same.
+    glitch_accel_mps2: float = 6.0
     # LiDAR odometry between two scans (kiss-icp on a court hall: millimetres).
     lidar_pos_noise_m: float = 0.005
     lidar_yaw_noise_rad: float = 0.003
@@ -160,11 +163,15 @@ class BaseEkf:
         t_old, v_old = self._wheel_hist[0]
         while self._imu_hist and self._imu_hist[0][0] <= t_old:
             self._imu_hist.popleft()  # the same window as the wheels'
-        imu_live = t - self.t_imu <= p.imu_timeout_s
-        if imu_live and t - t_old >= 0.5 * p.slip_window_s and self._imu_hist:
+        imu_live = t - self.t_imu <= p.imu_timeout_s and bool(self._imu_hist)
+        if t - t_old >= 0.5 * p.slip_window_s:
             a_wheel = (v_meas - v_old) / (t - t_old) / max(0.5, float(self.x[IK]))
-            a_imu = sum(a for _, a in self._imu_hist) / len(self._imu_hist) - float(self.x[IBA])
-            if abs(a_wheel - a_imu) > p.slip_accel_mps2:
+            if imu_live:
+                a_ref = sum(a for _, a in self._imu_hist) / len(self._imu_hist) - float(self.x[IBA])
+                limit = p.slip_accel_mps2
+            else:
+                a_ref, limit = 0.0, p.glitch_accel_mps2
+            if abs(a_wheel - a_ref) > limit:
                 if t > self.slip_until:
                     self.slip_events += 1
                 self.slip_until = t + p.slip_hold_s

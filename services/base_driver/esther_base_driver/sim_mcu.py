@@ -35,6 +35,10 @@ FIRMWARE_FILE = Path(__file__).resolve().parent / "firmware" / "esther_fw.py"
 # Pulse widths of a standard RC transmitter, us (see the README's "RC receiver" table).
 SWITCH_US = {"idle": 1000, "manual": 1500, "autonomous": 2000}
 ESTOP_US = {False: 1000, True: 2000}
+# The simulated ODrive carries a count forward over at most this gap since the world's last sample.
+MAX_CARRY_S = 1.0
+# The simulated board runs the loops it missed while the host process stalled, up to this long.
+MAX_CATCH_UP_S = 0.5
 
 
 def load_firmware(path: Path = FIRMWARE_FILE) -> ModuleType:
@@ -107,6 +111,7 @@ class SimOdrive:
         self.state = [1, 1]  # AXIS_STATE_IDLE until the firmware asks for closed loop
         self.counts = [0, 0]
         self._samples: deque[tuple[float, int, int]] = deque(maxlen=2)
+        self.read_t: float | None = None  # the firmware loop's time while it steps
         self._line = bytearray()
         self._replies: deque[bytes] = deque()
         self.lines = 0
@@ -146,14 +151,21 @@ class SimOdrive:
         self.counts = [msg.left_counts, msg.right_counts]
 
     def count_now(self, axis: int) -> int:
-        """The count at the moment of the read, as a real ODrive's: the world samples the encoders at
-        250 Hz, so the count is carried forward from the last two samples (at most one period)."""
+        """The count at the moment of the read (``read_t``, the firmware's loop time), as a real ODrive's.
+
+        The world's samples reach this process 5-100 ms late on a loaded machine, in bursts. The count
+        is carried forward from the last two samples at their speed over the whole gap: a count held
+        at the last sample (or carried one period only) would stand still through a delay and then
+        jump by all of it in one loop, a wheel-speed spike of ten times the chair's speed that no real
+        encoder makes. Past ``MAX_CARRY_S`` the world is taken as stalled and the count held.
+        """
         if len(self._samples) < 2:
             return self.counts[axis]
         (t0, *c0), (t1, *c1) = self._samples
         if t1 <= t0:
             return self.counts[axis]
-        dt = min(max(0.0, self._clock.now() - t1), t1 - t0)
+        now = self.read_t if self.read_t is not None else self._clock.now()
+        dt = min(max(0.0, now - t1), MAX_CARRY_S)
         return round(c1[axis] + (c1[axis] - c0[axis]) * dt / (t1 - t0))
 
     def _emit(self) -> None:
@@ -180,6 +192,7 @@ class SimMcuLink(McuLink):
         self.firmware: Any = None
         self.rc = SimRc(settings, clock)
         self.odrive: SimOdrive | None = None
+        self._next_t: float | None = None
 
     # the firmware's host port
     def _fw_read(self) -> bytes:
@@ -199,6 +212,7 @@ class SimMcuLink(McuLink):
         cfg = fw.Config(watchdog_timeout_ms=self.settings.watchdog_timeout_ms, loop_period_us=period_us)
         self.firmware = fw.Firmware(host, self.odrive, self.rc, cfg)
         self._sub = self._bus.subscribe(self._keys.sim_chair_encoders, self._on_encoders, latest_only=True)
+        self._next_t = None
         self._timer = self._scheduler.call_every(1.0 / self.settings.loop_rate_hz, self._step)
 
     def _on_encoders(self, msg: s.EncoderSample, key: str) -> None:
@@ -206,8 +220,33 @@ class SimMcuLink(McuLink):
             self.odrive.encoder_sample(msg)
 
     def _step(self) -> None:
-        if self.firmware is not None:
-            self.firmware.step(round(self._clock.now() * 1e6))
+        self._catch_up(self._clock.now(), current=True)
+
+    def _catch_up(self, now: float, current: bool = False) -> None:
+        """Run the firmware's loop at every period up to ``now``, each at its own time.
+
+        A board keeps its loop while the host stalls; stepped only by this process's timer, the
+        simulated one would skip the stalled periods, and the host, polling first after a stall,
+        would find no status and call the link lost. Past ``MAX_CATCH_UP_S`` of stall the missed
+        loops are dropped (the firmware's watchdog sees the gap either way).
+        """
+        if self.firmware is None or self.odrive is None:
+            return
+        period = 1.0 / self.settings.loop_rate_hz
+        if self._next_t is None or now - self._next_t > MAX_CATCH_UP_S:
+            self._next_t = now
+        # The loops missed before now; the timer's own (current) loop runs at its time, now.
+        while self._next_t <= now - 0.5 * period and self.firmware is not None:
+            self._loop(self._next_t)
+        if current and self.firmware is not None:
+            self._loop(now)
+
+    def _loop(self, t: float) -> None:
+        assert self.firmware is not None and self.odrive is not None
+        self.odrive.read_t = t
+        self.firmware.step(round(t * 1e6))
+        self.odrive.read_t = None
+        self._next_t = t + 1.0 / self.settings.loop_rate_hz
 
     def close(self) -> None:
         if self._timer is not None:
@@ -227,6 +266,7 @@ class SimMcuLink(McuLink):
         self._to_mcu.extend(data)
 
     def _read(self) -> bytes:
+        self._catch_up(self._clock.now())
         data = bytes(self._to_host)
         self._to_host.clear()
         return data

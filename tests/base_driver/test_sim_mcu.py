@@ -1,0 +1,57 @@
+"""The simulated microcontroller under a loaded host: its loop keeps time, its encoders keep counting."""
+
+from __future__ import annotations
+
+import itertools
+
+from esther_base_driver.sim_mcu import SimMcuLink, SimMcuSettings, SimOdrive
+from esther_shared import schemas as s
+from esther_shared.bus.memory import MemoryNetwork
+from esther_shared.keys import Keys
+from esther_shared.scheduler import VirtualScheduler
+
+
+def _link() -> tuple[SimMcuLink, VirtualScheduler]:
+    sched = VirtualScheduler()
+    bus = MemoryNetwork().bus("base_driver", sched, sched.clock)
+    link = SimMcuLink(SimMcuSettings(), bus, sched, sched.clock, Keys("esther"))
+    link.connect()
+    return link, sched
+
+
+def test_a_host_stall_does_not_stop_the_boards_loop() -> None:
+    """A host that stalls 200 ms and then polls finds the statuses of every loop it missed, each
+    stamped with its own time: the board kept its 250 Hz, as a real one does beside a busy host."""
+    link, sched = _link()
+    sched.run_until(0.1)
+    before = link.poll()
+    assert before, "the board reports while the host runs"
+    sched.clock.advance(0.2)  # the host process is starved: no timer runs
+    after = link.poll()
+    assert 45 <= len(after) <= 51
+    gaps = {b.t_us - a.t_us for a, b in itertools.pairwise(after)}
+    assert gaps == {4000}
+    assert after[0].t_us - before[-1].t_us == 4000
+    link.close()
+
+
+def test_a_stall_longer_than_the_catch_up_is_a_gap_not_a_flood() -> None:
+    link, sched = _link()
+    sched.run_until(0.1)
+    link.poll()
+    sched.clock.advance(3.0)
+    assert len(link.poll()) <= 2
+    link.close()
+
+
+def test_encoder_counts_carry_on_through_a_delivery_gap() -> None:
+    """Samples from the world stop arriving for 120 ms (the world's process starved): the counts the
+    firmware reads go on at the wheels' last speed instead of standing still and then jumping."""
+    sched = VirtualScheduler()
+    od = SimOdrive(lambda m: None, sched.clock)
+    for i in range(3):
+        od.encoder_sample(s.EncoderSample(stamp=i * 0.004, left_counts=100 * i, right_counts=-50 * i))
+    od.read_t = 0.008 + 0.120
+    assert od.count_now(0) == 200 + 3000 and od.count_now(1) == -100 - 1500
+    od.read_t = 0.008 + 5.0  # a world stalled for seconds: held where the carry ends
+    assert od.count_now(0) == 200 + 25000
