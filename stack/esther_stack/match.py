@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -45,6 +45,9 @@ class MatchConfig:
     robot: str = "esther"
     first_launch_s: float = 5.0
     gap_s: float = 4.0
+    # Trial n's ball is drawn from (seed, n) alone (the sim's launch_seed): a block of trials from
+    # first_trial on feeds the same balls as the same trials of one long run.
+    first_trial: int = 1
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def conditions(self) -> str:
@@ -66,7 +69,7 @@ def service_plan(cfg: MatchConfig) -> list[tuple[str, str, dict[str, Any]]]:
     plan: list[tuple[str, str, dict[str, Any]]] = [
         ("sim", "sim", {"bus": bus, "scenario": cfg.scenario, "trials": cfg.trials, "with_lidar": cfg.with_lidar,
                         "model_detections": model, "first_launch_s": cfg.first_launch_s, "gap_s": cfg.gap_s,
-                        "seed": cfg.seed}),
+                        "seed": cfg.seed, "launch_seed": cfg.seed, "first_trial": cfg.first_trial}),
     ]
     if cfg.vision == "images":
         for rig in RIG_IDS:
@@ -120,7 +123,8 @@ def plane_x(scenario: str) -> float:
 
 def build_harness(cfg: MatchConfig) -> HarnessMatch:
     """Every node of the match on one memory network, in virtual time."""
-    h = Harness(cfg.seed, record=False)
+    # The block's own noise (detections, clocks, plants): seeded by the seed and the block's first trial.
+    h = Harness(int(np.random.SeedSequence((cfg.seed, cfg.first_trial)).generate_state(1)[0]), record=False)
     h.net.serialize = False  # same messages, handed over as objects: the benchmark's cost is the cores'
     link_rng = h.rng()
     lo, hi = cfg.latency_min_ms / 1e3, cfg.latency_max_ms / 1e3
@@ -170,6 +174,57 @@ def run_harness(cfg: MatchConfig, progress: Callable[[int, int], None] | None = 
     m.wall_s = time.perf_counter() - t0
     m.harness.stop()
     return m
+
+
+# The benchmark runs its trials in blocks of this many, each a harness of its own (its own noise), side
+# by side on the machine's cores: the figures depend on the seed and the trial count, not on the cores.
+BLOCK_TRIALS = 10
+
+
+@dataclass
+class ShardedResult:
+    log: TrialLog
+    wall_s: float
+    virtual_s: float
+    blocks: int
+    jobs: int
+
+
+def _run_block(cfg: MatchConfig) -> tuple[dict[int, Any], float, float]:
+    m = run_harness(cfg)
+    return m.log.trials, m.wall_s, m.harness.now
+
+
+def run_blocks(cfg: MatchConfig, jobs: int, progress: Callable[[int, int], None] | None = None) -> ShardedResult:
+    """The trials of ``cfg`` in blocks of BLOCK_TRIALS, ``jobs`` blocks at a time in worker processes."""
+    import concurrent.futures as cf
+    import dataclasses
+    import multiprocessing
+
+    blocks = [dataclasses.replace(cfg, first_trial=cfg.first_trial + i,
+                                  trials=min(BLOCK_TRIALS, cfg.trials - i))
+              for i in range(0, cfg.trials, BLOCK_TRIALS)]
+    log = TrialLog(plane_x(cfg.scenario))
+    t0 = time.perf_counter()
+    virtual = 0.0
+    jobs = max(1, min(jobs, len(blocks)))
+    results: Iterator[tuple[dict[int, Any], float, float]]
+    if jobs == 1:
+        results = map(_run_block, blocks)
+        pool = None
+    else:
+        pool = cf.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+        results = pool.map(_run_block, blocks)
+    try:
+        for trials, _wall, v in results:
+            log.trials.update(trials)
+            virtual += v
+            if progress is not None:
+                progress(len(log.done()), cfg.trials)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    return ShardedResult(log, time.perf_counter() - t0, virtual, len(blocks), jobs)
 
 
 def latency_summary(stats: dict[str, s.ServiceStats], keys: Keys) -> dict[str, Any]:

@@ -118,6 +118,19 @@ def test_launches_are_reproducible_from_the_seed() -> None:
     assert Feeder(sc, np.random.default_rng(8)).launch(0.0) != a[0]
 
 
+def test_a_seeded_feeder_draws_each_trials_ball_alone() -> None:
+    """With a launch seed, trial n's ball is the same in a long run and in a block starting at n."""
+    sc = load_scenario("court-8m")
+    long_run = Feeder(sc, np.random.default_rng(1), seed=5)
+    balls = [long_run.launch(float(i)) for i in range(6)]
+    block = Feeder(sc, np.random.default_rng(2), seed=5, first_trial=4)
+    later = [block.launch(float(i)) for i in range(3, 6)]
+    assert [b.trial for b in later] == [4, 5, 6]
+    assert later == balls[3:]
+    assert Feeder(sc, np.random.default_rng(1), seed=6).launch(0.0) != balls[0]
+    assert len({b.velocity for b in balls}) == 6
+
+
 def test_court_8m_reproduces_the_interception_plane_statistics() -> None:
     """REFERENCE.md: every figure within 20% (the benchmark's check), every ball bounces once."""
     result = interception_statistics("court-8m", 200, 0)

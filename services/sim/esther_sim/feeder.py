@@ -173,16 +173,24 @@ class Launch(_Model):
 
 
 class Feeder:
-    """Draws launches from a scenario's feeder with its own random generator."""
+    """Draws launches from a scenario's feeder with its own random generator.
 
-    def __init__(self, scenario: Scenario, rng: np.random.Generator) -> None:
+    With ``seed`` set, trial n's launch is drawn from a generator of its own, seeded by (seed, n): the
+    same ball whatever ran before it, so that a benchmark split into blocks of trials run side by side
+    feeds the balls of one long run. ``first_trial`` numbers the first launch.
+    """
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator, *, seed: int | None = None,
+                 first_trial: int = 1) -> None:
         self.scenario = scenario
         self.spec = scenario.feeder
         self.rng = rng
-        self._trial = 0
+        self.seed = seed
+        self._trial = first_trial - 1
 
     def launch(self, t: float) -> Launch:
-        sp, rng = self.spec, self.rng
+        sp = self.spec
+        rng = self.rng if self.seed is None else np.random.default_rng((self.seed, self._trial + 1))
         p = np.array([sp.position_m.x.sample(rng), sp.position_m.y.sample(rng), sp.position_m.z.sample(rng)])
         aim_y = nominal_contact_y(sp.aim_height_m)
         heading = math.atan2(aim_y - p[1], self.scenario.plane_x_m - p[0]) + math.radians(sp.azimuth_deg.sample(rng))

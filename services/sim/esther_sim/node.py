@@ -31,6 +31,10 @@ class WorldSettings(ServiceSettings):
     rig_layout: str = Field(default="court", description="rig layout name or YAML path")
     # The feeder waits for the robot: launches start first_launch_s after autonomous mode is on.
     wait_for_autonomous: bool = True
+    # Set: trial n's ball is drawn from (launch_seed, n) alone, the same ball in a run of any length
+    # or in a block of trials run apart (the benchmark's parallel blocks). Unset: one stream from the seed.
+    launch_seed: int | None = Field(default=None, ge=0)
+    first_trial: int = Field(default=1, ge=1, description="number of the first launch")
 
 
 class WorldNode(Node):
@@ -45,7 +49,8 @@ class WorldNode(Node):
                  if st.model_detections != "none" else None)
         cfg = WorldConfig(trials=st.trials, first_launch_s=st.first_launch_s, gap_s=st.gap_s,
                           truth_rate_hz=st.truth_rate_hz, with_lidar=st.with_lidar, model_rigs=model,
-                          wait_for_autonomous=st.wait_for_autonomous)
+                          wait_for_autonomous=st.wait_for_autonomous, launch_seed=st.launch_seed,
+                          first_trial=st.first_trial)
         self.world = World(scenario, self.ctx.rng, cfg, t0=self.ctx.clock.now())
         self.pubs: dict[str, Publisher[s.Message]] = {
             name: self.ctx.bus.publisher(getattr(k, name))

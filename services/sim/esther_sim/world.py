@@ -54,6 +54,9 @@ class WorldConfig:
     model_rigs: ModelRigsConfig | None = None
     # Feed only while the robot is in autonomous mode (the operator's go), first_launch_s after it.
     wait_for_autonomous: bool = False
+    # Launches drawn per trial from (launch_seed, trial number) when set (see Feeder); numbering from first_trial.
+    launch_seed: int | None = None
+    first_trial: int = 1
 
 
 @dataclass
@@ -131,7 +134,8 @@ class World:
         self.sensors = ChairWithSensors(self.chair, np.random.default_rng(rng.integers(2**63)), hall=hall_map,
                                         with_lidar=cfg.with_lidar)
         self.arm = ArmPlant.at_rest(cfg.q_ready, t0)
-        self.feeder = Feeder(scenario, np.random.default_rng(rng.integers(2**63)))
+        self.feeder = Feeder(scenario, np.random.default_rng(rng.integers(2**63)), seed=cfg.launch_seed,
+                             first_trial=cfg.first_trial)
         self.referee = Referee(scenario)
         self.phase = Phase.WAITING
         self.next_launch_t = t0 + cfg.first_launch_s

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import socket
 import threading
 import time
@@ -14,7 +15,15 @@ from typing import Annotated, Any
 import typer
 
 from esther_stack.cli import app, bench_app, fail
-from esther_stack.match import RIG_IDS, MatchConfig, latency_summary, plane_x, run_harness, service_plan
+from esther_stack.match import (
+    BLOCK_TRIALS,
+    RIG_IDS,
+    MatchConfig,
+    latency_summary,
+    plane_x,
+    run_blocks,
+    service_plan,
+)
 
 PAPER = {  # Table I (REFERENCE.md): hit / success
     "court-8m": (0.73, 0.66), "court-12m": (0.60, 0.53), "lab-launcher": (0.93, 0.80), "lab-human": (0.40, 0.33),
@@ -244,8 +253,10 @@ def bench_table1(  # noqa: PLR0917 - typer options
     noise: Annotated[str, typer.Option(help="rig (the rigs' own anisotropic noise) or original")] = "rig",
     json_out: Annotated[Path | None, typer.Option("--json", help="write the figures here")] = None,
     report: Annotated[Path | None, typer.Option(help="also write the report folder (CSV, figures)")] = None,
+    jobs: Annotated[int, typer.Option(min=0, help="worker processes (0: one per core); the figures do not "
+                                                  "depend on it")] = 0,
 ) -> None:
-    """Table I in the deterministic harness: the same service cores, virtual time."""
+    """Table I in the deterministic harness: the same service cores, virtual time, blocks of trials side by side."""
     if vision not in ("images", "model"):
         raise fail("--vision is images or model")
     if noise not in ("rig", "original"):
@@ -261,9 +272,10 @@ def bench_table1(  # noqa: PLR0917 - typer options
     def progress(n: int, total: int) -> None:
         typer.echo(f"  {n}/{total} trials, {time.perf_counter() - t0:.0f} s", err=True)
 
-    m = run_harness(cfg, progress=progress)
+    m = run_blocks(cfg, jobs or len(os.sched_getaffinity(0)), progress=progress)
     extra = {"benchmark": "table1", "scenario": scenario, "seed": seed, "vision": vision, "noise": noise,
-             "conditions": cfg.conditions(), "wall_s": m.wall_s, "virtual_s": m.harness.now,
+             "conditions": cfg.conditions(), "wall_s": m.wall_s, "virtual_s": m.virtual_s, "jobs": m.jobs,
+             "blocks": m.blocks, "block_trials": BLOCK_TRIALS,
              "paper": dict(zip(("hit_rate", "success_rate"), PAPER.get(Path(scenario).stem, (None, None)),
                                strict=True))}
     if report is not None:
@@ -274,7 +286,8 @@ def bench_table1(  # noqa: PLR0917 - typer options
         summary = {**m.log.summary(), **extra}
     summary = {**summary, "trials": summary["trials"]}
     typer.echo(_table(summary, Path(scenario).stem))
-    typer.echo(f"  {'wall time':>18}: {m.wall_s:.0f} s for {m.harness.now:.0f} s of court time")
+    typer.echo(f"  {'wall time':>18}: {m.wall_s:.0f} s for {m.virtual_s:.0f} s of court time "
+               f"({m.blocks} blocks of {BLOCK_TRIALS} trials, {m.jobs} at a time)")
     if json_out is not None:
         from esther_stack.report import _finite
 
