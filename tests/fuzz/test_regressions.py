@@ -54,3 +54,23 @@ def test_base_driver_never_plans_from_a_diverged_filter() -> None:
     assert h.scheduler.errors == 0
     assert all(math.isfinite(v) for v in node.ekf.pose)
     assert cmds and all(math.isfinite(c.left) and math.isfinite(c.right) for c in cmds)
+
+
+def test_wam_bridge_drops_feedback_it_cannot_parse_and_replays() -> None:
+    # A FEEDBACK frame with a valid CRC and an unknown status byte raised ValueError in the reader
+    # thread (which then died: no feedback ever again); a replayed frame was taken as new.
+    from esther_arm_driver import protocol as ap
+    from esther_arm_driver.backend import WamBridgeSettings
+    from esther_arm_driver.wam_bridge import WamBridgeBackend
+
+    be = WamBridgeBackend(WamBridgeSettings(), 500.0, lambda: 0.0)
+    q = np.full(7, 0.1)
+    good = ap.feedback(0.0, q, q, ap.WamStatus.TRACKING)
+    be._receive(ap.encode(ap.FrameType.FEEDBACK, 1, good[:-1] + bytes([7])))
+    be._receive(ap.encode(ap.FrameType.FEEDBACK, 2, ap.feedback(0.0, np.full(7, np.nan), q, ap.WamStatus.TRACKING)))
+    assert be.bad_payloads == 2 and be.feedback() is None
+    be._receive(ap.encode(ap.FrameType.FEEDBACK, 3, good))
+    fb = be.feedback()
+    assert fb is not None and np.allclose(fb.q, 0.1)
+    be._receive(ap.encode(ap.FrameType.FEEDBACK, 3, ap.feedback(0.0, -q, q, ap.WamStatus.TRACKING)))
+    assert be.out_of_order == 1 and be.feedback() is fb

@@ -146,6 +146,13 @@ def feedback(stamp: float, q: F64, qd: F64, status: WamStatus) -> bytes:
 
 
 def parse_feedback(p: bytes) -> tuple[float, F64, F64, WamStatus]:
+    """ProtocolError for a non-finite value or an unknown status (a frame can pass its CRC and still be wrong)."""
     (stamp,) = struct.unpack_from("<d", p)
     v = np.frombuffer(p, dtype="<f8", offset=8, count=14)
-    return float(stamp), v[:7].copy(), v[7:].copy(), WamStatus(p[-1])
+    if not (np.isfinite(v).all() and np.isfinite(stamp)):
+        raise ProtocolError("FEEDBACK with a non-finite value")
+    try:
+        status = WamStatus(p[-1])
+    except ValueError:
+        raise ProtocolError(f"FEEDBACK with unknown status {p[-1]}") from None
+    return float(stamp), v[:7].copy(), v[7:].copy(), status

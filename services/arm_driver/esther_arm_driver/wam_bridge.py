@@ -37,6 +37,8 @@ class WamBridgeBackend(ArmBackend):
         self.error = ""
         self.decoder = p.FrameDecoder()
         self.seq_gaps = 0
+        self.out_of_order = 0  # frames not newer than the last one (replayed or reordered): dropped
+        self.bad_payloads = 0  # valid frames whose payload does not parse (unknown status, NaN): dropped
 
     # ---------------------------------------------------------------- lifecycle
     def connect(self) -> None:
@@ -138,13 +140,26 @@ class WamBridgeBackend(ArmBackend):
                 if not self._closing.is_set():
                     self.error = "WAM bridge closed the connection"
                 return
-            for f in self.decoder.feed(data):
-                if self._last_rx_seq is not None and f.seq != (self._last_rx_seq + 1) & 0xFFFFFFFF:
-                    self.seq_gaps += 1
-                self._last_rx_seq = f.seq
-                if f.ftype == p.FrameType.FEEDBACK:
+            self._receive(data)
+
+    def _receive(self, data: bytes) -> None:
+        """Bytes from the bridge: only a valid FEEDBACK newer than the last frame becomes the feedback.
+        A replayed or older frame and a payload that does not parse are counted and dropped."""
+        for f in self.decoder.feed(data):
+            last = self._last_rx_seq
+            if last is not None and not 0 < (f.seq - last) & 0xFFFFFFFF < 0x80000000:
+                self.out_of_order += 1
+                continue
+            if last is not None and f.seq != (last + 1) & 0xFFFFFFFF:
+                self.seq_gaps += 1
+            self._last_rx_seq = f.seq
+            if f.ftype == p.FrameType.FEEDBACK:
+                try:
                     _, q, qd, status = p.parse_feedback(f.payload)
-                    remote = "" if status == p.WamStatus.TRACKING else status.name.lower()
-                    fb = Feedback(self.now(), q, qd, remote)
-                    with self._lock:
-                        self._latest = fb
+                except p.ProtocolError:
+                    self.bad_payloads += 1
+                    continue
+                remote = "" if status == p.WamStatus.TRACKING else status.name.lower()
+                fb = Feedback(self.now(), q, qd, remote)
+                with self._lock:
+                    self._latest = fb
