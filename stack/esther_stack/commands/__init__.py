@@ -2,4 +2,4 @@
 
 COMMAND_MODULES: tuple[str, ...] = (
     "bench_bus", "record", "bench_feeder", "rig", "bench_chair", "fusion", "stroke", "base",
-    "bench_render", "match", "deploy", "certs", "ops", "bench_world", "faults")
+    "bench_render", "match", "deploy", "certs", "ops", "bench_world", "faults", "soak")

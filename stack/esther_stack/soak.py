@@ -1,0 +1,228 @@
+"""The soak: the live match (every service its own process over zenoh) fed balls for M minutes while
+every service's memory and its statistics are sampled; memory growth and rate/latency trends judged.
+
+- memory: each process's VmRSS (``/proc/<pid>/status``) every ``sample_s``;
+- rates: each topic's message count from the services' statistics topics, as count/uptime between
+  samples (exact, unlike a one-second window); latencies: each input's p50/p99 of its last window.
+
+After the warm-up, the first and the last quarter of the samples are compared: memory must grow by
+less than ``max_growth`` (10%) in every service; every steady topic (periodic: its rate varies by less
+than 25% between samples of the first quarter; ball-driven topics come in bursts and are only
+reported) must keep at least 90% of its rate, and its latency (the median over the quarter of each sample's
+p50) may rise by at most 10% plus ``latency_slack_ms`` (2 ms: a 0.3 ms median doubling to 0.6 ms on a
+shared machine is not a decay).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from esther_stack.faults_live import LiveStack, _cfg
+
+
+def rss_kib(pid: int) -> int | None:
+    """VmRSS of a process in KiB, or None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+@dataclass
+class Samples:
+    t: list[float] = field(default_factory=list)  # seconds since the stack was up
+    rss: dict[str, list[tuple[float, int]]] = field(default_factory=dict)  # service -> (t, KiB)
+    # "service|direction|key" -> (t, uptime_s, count, latency_p50_ms, latency_p99_ms)
+    topics: dict[str, list[tuple[float, float, int, float | None, float | None]]] = field(default_factory=dict)
+    trials: list[tuple[float, int]] = field(default_factory=list)
+
+
+class Trend(BaseModel):
+    name: str
+    first: float | None
+    last: float | None
+    change: float | None = Field(description="last / first - 1")
+    gated: bool
+    ok: bool
+
+
+class SoakReport(BaseModel):
+    minutes: float
+    warmup_s: float
+    sample_s: float
+    samples: int
+    trials: int
+    success_rate: float | None
+    memory: list[Trend]
+    rates: list[Trend]
+    latencies: list[Trend]
+    problems: list[str]
+    passed: bool
+    criteria: str
+
+
+def _quarters(ts: list[float], start: float) -> tuple[float, float, float] | None:
+    """(start, end of the first quarter, start of the last quarter) of the judged span."""
+    kept = [t for t in ts if t >= start]
+    if len(kept) < 4:
+        return None
+    a, b = kept[0], kept[-1]
+    q = (b - a) / 4.0
+    return a, a + q, b - q
+
+
+def _mean(v: list[float]) -> float | None:
+    return float(np.mean(v)) if v else None
+
+
+def _median(v: list[float]) -> float | None:
+    return float(np.median(v)) if v else None
+
+
+def analyse(smp: Samples, warmup_s: float, *, max_growth: float = 0.10, min_rate_ratio: float = 0.90,
+            latency_slack_ms: float = 2.0, steady_cv: float = 0.25) -> tuple[list[Trend], list[Trend], list[Trend]]:
+    """Memory, rate and latency trends: the last quarter after the warm-up against the first."""
+    span = _quarters(smp.t, warmup_s)
+    memory: list[Trend] = []
+    rates: list[Trend] = []
+    lats: list[Trend] = []
+    if span is None:
+        return memory, rates, lats
+    a, q1, q4 = span
+    for name, series in sorted(smp.rss.items()):
+        first = _mean([v for t, v in series if a <= t <= q1])
+        last = _mean([v for t, v in series if t >= q4])
+        ch = last / first - 1.0 if first and last is not None else None
+        memory.append(Trend(name=name, first=first, last=last, change=ch, gated=True,
+                            ok=ch is not None and ch < max_growth))
+    for name, tseries in sorted(smp.topics.items()):
+        pts = [(t, up, n) for t, up, n, _, _ in tseries if t >= a]
+
+        def rate(lo: float, hi: float, pts: list[tuple[float, float, int]] = pts) -> tuple[float | None, list[float]]:
+            w = [(up, n) for t, up, n in pts if lo <= t <= hi]
+            if len(w) < 2 or w[-1][0] <= w[0][0] or w[-1][1] < w[0][1]:
+                return None, []
+            per = [(n1 - n0) / (u1 - u0) for (u0, n0), (u1, n1) in itertools.pairwise(w) if u1 > u0]
+            return (w[-1][1] - w[0][1]) / (w[-1][0] - w[0][0]), per
+
+        r1, per1 = rate(a, q1)
+        r4, _ = rate(q4, math.inf)
+        steady = bool(r1 and r1 >= 1.0 and len(per1) >= 2 and np.std(per1) / np.mean(per1) < steady_cv)
+        ch = r4 / r1 - 1.0 if r1 and r4 is not None else None
+        rates.append(Trend(name=name, first=r1, last=r4, change=ch, gated=steady,
+                           ok=not steady or (r4 is not None and r1 is not None and r4 >= min_rate_ratio * r1)))
+        if name.split("|")[1] == "in":
+            l1 = _median([p50 for t, _, _, p50, _ in tseries if a <= t <= q1 and p50 is not None])
+            l4 = _median([p50 for t, _, _, p50, _ in tseries if t >= q4 and p50 is not None])
+            if l1 is not None:
+                lch = l4 / l1 - 1.0 if l4 is not None and l1 > 0 else None
+                lats.append(Trend(name=name, first=l1, last=l4, change=lch, gated=steady,
+                                  ok=not steady or (l4 is not None and l4 <= l1 * (1.0 + 0.10) + latency_slack_ms)))
+    return memory, rates, lats
+
+
+def sample_once(st: LiveStack, smp: Samples, t: float) -> None:
+    smp.t.append(t)
+    for name, pid in st.pids().items():
+        kib = rss_kib(pid)
+        if kib is not None:
+            smp.rss.setdefault(name, []).append((t, kib))
+    with st.lock:
+        stats = dict(st.obs_data.stats)
+    for svc, (_, m) in stats.items():
+        for tp in m.topics:
+            smp.topics.setdefault(f"{svc}|{tp.direction}|{tp.key}", []).append(
+                (t, m.uptime_s, tp.count, tp.latency_p50_ms, tp.latency_p99_ms))
+    smp.trials.append((t, st.done()))
+
+
+def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: float = 60.0,
+             folder: Path | None = None, progress: Callable[[str], None] | None = None) -> tuple[SoakReport, Samples]:
+    """The live match for ``minutes`` (warm-up included), sampled every ``sample_s``."""
+    say = progress or (lambda msg: None)
+    folder = folder or Path(tempfile.mkdtemp(prefix="esther-soak-"))
+    smp = Samples()
+    problems: list[str] = []
+    with LiveStack(_cfg(0, seed), folder) as st:  # 0 trials: the feeder launches for ever
+        st.start()
+        t0 = time.monotonic()
+        duration = minutes * 60.0
+        next_sample = 0.0
+        next_say = 30.0
+        while (el := time.monotonic() - t0) < duration:
+            st.check_deaths()
+            if st.problems:
+                problems += st.problems
+                break
+            if el >= next_sample:
+                sample_once(st, smp, el)
+                next_sample += sample_s
+            if el >= next_say:
+                say(f"  soak: {el / 60:.1f} of {minutes:g} min, {st.done()} trials")
+                next_say += 30.0
+            time.sleep(min(0.5, max(0.0, next_sample - (time.monotonic() - t0))))
+        sample_once(st, smp, time.monotonic() - t0)
+        trials, success = st.done(), st.success_rate()
+    memory, rates, lats = analyse(smp, warmup_s)
+    if not memory:
+        problems.append(f"too few samples after the {warmup_s:g} s warm-up to judge ({len(smp.t)} in all)")
+    gated = [x for x in (*memory, *rates, *lats) if x.gated]
+    passed = not problems and bool(memory) and all(x.ok for x in gated)
+    report = SoakReport(
+        minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, samples=len(smp.t), trials=trials,
+        success_rate=success, memory=memory, rates=rates, latencies=lats, problems=problems, passed=passed,
+        criteria="after the warm-up, last quarter vs first: every service's RSS grows < 10%; every steady topic "
+                 "keeps >= 90% of its rate; its latency (median of the samples' p50) rises <= 10% + 2 ms",
+    )
+    return report, smp
+
+
+def summary_lines(r: SoakReport) -> list[str]:
+    def pct(v: float | None) -> str:
+        return "   n/a" if v is None else f"{100 * v:+5.1f}%"
+
+    out = [f"soak: {r.minutes:g} min, {r.samples} samples, {r.trials} trials, success "
+           + ("n/a" if r.success_rate is None else f"{100 * r.success_rate:.0f}%")]
+    out.append("  memory (RSS, first -> last quarter):")
+    for m in r.memory:
+        out.append(f"    {m.name:<14} {(m.first or 0) / 1024:7.1f} -> {(m.last or 0) / 1024:7.1f} MiB {pct(m.change)}"
+                   f"{'' if m.ok else '  FAIL'}")
+    bad = [x for x in (*r.rates, *r.latencies) if x.gated and not x.ok]
+    n_rates = sum(x.gated for x in r.rates)
+    n_lat = sum(x.gated for x in r.latencies)
+    out.append(f"  steady topics judged: {n_rates} rates, {n_lat} latencies; {len(bad)} decayed")
+    worst_rate = min((x for x in r.rates if x.gated and x.change is not None), key=lambda x: x.change or 0.0,
+                     default=None)
+    if worst_rate is not None:
+        out.append(f"    largest rate drop: {worst_rate.name} {pct(worst_rate.change)}")
+    worst_lat = max((x for x in r.latencies if x.gated and x.change is not None), key=lambda x: x.change or 0.0,
+                    default=None)
+    if worst_lat is not None:
+        out.append(f"    largest latency rise: {worst_lat.name} {(worst_lat.first or 0):.2f} -> "
+                   f"{(worst_lat.last or 0):.2f} ms")
+    for x in bad:
+        out.append(f"    FAIL {x.name}: {x.first} -> {x.last}")
+    out += [f"  problem: {p}" for p in r.problems]
+    out.append(f"  {'PASS' if r.passed else 'FAIL'}: {r.criteria}")
+    return out
+
+
+def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
+    out = r.model_dump(mode="json")
+    out["rss_kib"] = dict(smp.rss)
+    out["trials_over_time"] = smp.trials
+    return out
