@@ -503,6 +503,9 @@ def run_harness_scenarios(cfg: MatchConfig, only: list[str] | None = None,
     if progress:
         progress("clean run")
     clean = run_clean(cfg)
+    if progress:
+        progress(f"clean: {100 * clean.success_rate:.0f}% success over {clean.trials} trials"
+                 + (f"; {len(clean.unsafe)} unsafe events" if clean.unsafe else ""))
     out = []
     for n in names:
         if progress:

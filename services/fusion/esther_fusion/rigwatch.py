@@ -31,7 +31,7 @@ class RigWatchConfig:
     max_residual_m: float = 0.5
     offset_min_samples: int = 40
     offset_window: int = 120
-    offset_threshold_s: float = 0.008
+    offset_threshold_s: float = 0.012
     refine_threshold_s: float = 0.002
     compensate: bool = True
 

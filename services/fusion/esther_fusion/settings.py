@@ -125,7 +125,8 @@ class RigWatchSettings(BaseModel):
     # ~1-2 flights of one rig; the median of 40 is good to ~1.5 ms.
     offset_min_samples: int = Field(default=_W.offset_min_samples, ge=5)
     offset_window: int = Field(default=_W.offset_window, ge=5)
-    # chrony keeps rigs within a few ms (the fusion's rig_clock_std_s covers them): 8 ms is a broken sync.
+    # chrony keeps rigs within a few ms, and a rig's calibration error (~3 cm along the flight at 15 m/s)
+    # looks like 2-4 ms more: a clean court-8m match showed one rig at -8 ms. 12 ms is a broken sync.
     offset_threshold_s: float = Field(default=_W.offset_threshold_s, gt=0.0, le=1.0)
     # A compensated rig's estimate is refined past this (the median of 40 is good to ~1.5 ms).
     refine_threshold_s: float = Field(default=_W.refine_threshold_s, gt=0.0, le=1.0)
