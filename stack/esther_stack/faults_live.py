@@ -894,10 +894,12 @@ def serial_cut(folder: Path | None = None, cut_s: float = 2.0) -> FaultResult:
             t_plug = time.time()
             plug()
             goals_for(3.0)
-            ok_after, _ = request()
+            t_ask = time.time()
+            ok_after, why_after = request()
             t_after = time.time()
             goals_for(0.5)
-            seen = {"t_cut": t_cut, "t_plug": t_plug, "moving": moving, "ok_after": ok_after, "t_after": t_after}
+            seen = {"t_cut": t_cut, "t_plug": t_plug, "moving": moving, "ok_after": ok_after, "t_after": t_after,
+                    "why_after": why_after, "t_ask": t_ask}
     finally:
         if bus is not None:
             bus.close()
@@ -910,7 +912,9 @@ def serial_cut(folder: Path | None = None, cut_s: float = 2.0) -> FaultResult:
     t_report = next((t for t, st_ in states if t >= t_cut and "link_down" in st_.faults), None)
     t_health = next((t for t, h in healths if t >= t_cut and h.level == s.HealthLevel.ERROR), None)
     t_link_back = next((t for t, st_ in states if t >= t_plug and "link_down" not in st_.faults), None)
-    idle_after = [st_.mode for t, st_ in states if t_cut <= t <= seen["t_after"] - 0.05]
+    # From the driver's first report of the cut to the new request (by the states' own stamps).
+    t_down = next((st_.stamp for t, st_ in states if t >= t_cut and "link_down" in st_.faults), math.inf)
+    idle_after = [st_.mode for _, st_ in states if t_down <= st_.stamp < seen["t_ask"]]
     log_failed = first_log(out / "logs" / "base_driver.log", t_cut, "microcontroller link")
     moved_again = any(t > seen["t_after"] and not z for t, z in zero_log)
     checks = {
@@ -932,6 +936,7 @@ def serial_cut(folder: Path | None = None, cut_s: float = 2.0) -> FaultResult:
         stop_s=_since(t_zero, t_cut), recover_s=_since(t_link_back, t_plug), passed=not failed,
         criteria="; ".join(checks),
         notes=(f"failed: {', '.join(failed)}; " if failed else "")
+        + (f"autonomy after the re-plug refused: {seen['why_after']}; " if not seen["ok_after"] else "")
         + f"driver logged the link failure {_since(log_failed, t_cut)} s after the cut, link_down on its state "
           f"{_since(t_report, t_cut)} s, health error {_since(t_health, t_cut)} s; firmware watchdog 200 ms",
     )
