@@ -93,6 +93,20 @@ def service_plan(cfg: MatchConfig) -> list[tuple[str, str, dict[str, Any]]]:
     return plan
 
 
+def real_time(cfg: MatchConfig) -> MatchConfig:
+    """Settings for the match as processes in real time (esther sim, the simulated compose).
+
+    Twelve processes on two cores deliver a message in 5-100 ms (a court's onboard computer: ~1 ms).
+    The arm's commands start 120 ms after they are issued, so that they reach the driver before
+    their start less its lead; the driver streams the simulated arm's setpoints 40 ms ahead, each
+    stamped with the time it is for and applied then, so that the arm follows its trajectory and
+    not the bus's delay.
+    """
+    cfg.overrides.setdefault("strategizer", {})["command_lead_ms"] = 120.0
+    cfg.overrides.setdefault("arm_driver", {})["backend"] = {"type": "sim", "setpoint_lead_ms": 40.0}
+    return cfg
+
+
 def node_classes() -> dict[str, type[Node]]:
     from esther_arm_driver.node import ArmDriverNode
     from esther_base_driver.node import BaseDriverNode

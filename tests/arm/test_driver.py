@@ -143,6 +143,23 @@ def test_stale_feedback_and_tracking_errors_fault_into_a_safe_hold() -> None:
     assert "tracking error" in c2.status(0.01)[1]
 
 
+def test_tracking_is_judged_against_the_reference_when_the_sample_was_taken() -> None:
+    """At the swing's top speed (3.9 rad/s) a sample that took 80 ms to arrive (a loaded bus) is 0.3
+    rad behind the reference now, but on the reference of its own time: no fault. Judged at arrival
+    it would be one."""
+    k = swing()
+    for sampled, faults in ((True, False), (False, True)):
+        c = ready_core()
+        assert c.on_command(command(k, 0.1, 0.0), 0.0) == ""
+        t_s = 0.1 + 3.9 / 6.82  # the triangle's top speed
+        c.setpoint(t_s)
+        q, _, _ = k.evaluate(t_s - 0.1)
+        now = t_s + 0.08
+        c.setpoint(now)
+        c.on_feedback(q, now, now, sampled=t_s if sampled else None)
+        assert (c.status(now)[0] == s.ArmStatus.FAULT) == faults
+
+
 def test_a_trajectory_still_moving_long_after_its_issue_is_stale() -> None:
     c = ArmDriverCore(DriverConfig(max_command_age_s=0.5))
     c.on_feedback(Q0, 0.0, 0.0)

@@ -89,3 +89,45 @@ def test_deterministic_and_racket_face_from_kinematics() -> None:
     chair = (0.0, 1.0, np.pi / 2)
     np.testing.assert_allclose(a.racket_face(chair).centre, wam.racket_face(a.q, chair).centre)
     np.testing.assert_allclose(a.racket_velocity(chair), wam.racket_velocity(a.q, a.qd, chair))
+
+
+def test_setpoints_streamed_ahead_of_a_slow_bus_are_applied_at_their_stamps() -> None:
+    """The driver streams each setpoint 60 ms ahead; the bus delivers them in order 20-50 ms late.
+    Applied at their stamps, the plant follows the swing as closely as with an instant bus; the same
+    setpoints applied as they arrive (no lead) leave it behind by tenths of a radian."""
+    k = _swing()
+    rng = np.random.default_rng(0)
+
+    def run(lead_s: float) -> float:
+        plant = ArmPlant.at_rest(k.q[0], t=10.0 - lead_s)  # the swing starts at 10 s
+        sent = []
+        arrival = 0.0
+        for i in range(int(k.duration * 500) + 100):
+            t = 10.0 - lead_s + i / 500
+            q, qd, qdd = k.evaluate(t + lead_s - 10.0)
+            arrival = max(arrival, t + float(rng.uniform(0.02, 0.05)))  # one stream: in order, in bursts
+            sent.append((arrival, t + lead_s, q, qd, qdd))
+        worst = 0.0
+        for arrival, stamp, q, qd, qdd in sent:
+            plant.advance_to(arrival)
+            q_ref, _, _ = k.evaluate(max(plant.t - 10.0, 0.0))
+            worst = max(worst, float(np.max(np.abs(plant.q - q_ref))))
+            plant.set_reference(stamp, q, qd, qdd)
+        return worst
+
+    assert run(0.06) < 1e-3
+    assert run(0.0) > 0.05
+
+
+def test_a_repeated_hold_queues_nothing() -> None:
+    plant = ArmPlant.at_rest(np.zeros(7), t=0.0)
+    for i in range(50):
+        plant.set_reference(0.06 + i * 0.002, np.zeros(7), np.zeros(7), np.zeros(7))
+    assert not plant.ahead
+    moved = np.full(7, 0.1)
+    plant.set_reference(0.2, moved, np.zeros(7), np.zeros(7))
+    assert len(plant.ahead) == 1
+    plant.advance_to(0.19)
+    assert np.allclose(plant.q, 0.0)
+    plant.advance_to(0.6)
+    assert np.allclose(plant.q, moved, atol=1e-3)

@@ -1,5 +1,6 @@
 # Written by `esther deploy sim-configs`; tests/deploy checks it matches the match's plan.
 backend:
+  setpoint_lead_ms: 40.0
   type: sim
 bus:
   connect:

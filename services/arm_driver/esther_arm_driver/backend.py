@@ -26,6 +26,9 @@ class Feedback:
     q: F64
     qd: F64
     remote_status: str = ""  # what the arm's own controller reports beyond q and qd ('' = tracking)
+    # Court-clock time the arm measured it, when the arm says (the simulated one stamps its
+    # samples): tracking is judged against the reference at that time, not at arrival.
+    sampled: float | None = None
 
 
 class ArmBackend(ABC):
@@ -45,6 +48,10 @@ class ArmBackend(ABC):
     def feedback(self) -> Feedback | None:
         """The newest measurement, or None before the first one."""
 
+    # How far ahead of the court clock setpoints are streamed, each stamped with the time it is for
+    # (0: streamed as due). Only the simulated arm, whose setpoints cross a loaded bus, looks ahead.
+    setpoint_lead_s: float = 0.0
+
     def hold(self) -> None:  # noqa: B027 - a backend without a hold command simply stops streaming
         """Ask the arm's own controller to brake and hold (shutdown, faults)."""
 
@@ -62,6 +69,11 @@ class SimArmSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     type: Literal["sim"] = "sim"
+    # Setpoints reach the world's process 5-100 ms late when twelve processes share two cores (a
+    # WAM's CAN bus: ~1 ms). Streamed this far ahead, each stamped with the time it is for, they are
+    # applied by the simulated arm at their stamps: it tracks the trajectory, not the bus's delay.
+    # A fault's hold then reaches the joints this much later. 0 in the harness (no delay there).
+    setpoint_lead_ms: float = Field(default=0.0, ge=0.0, le=200.0)
 
 
 class WamBridgeSettings(BaseModel):

@@ -90,13 +90,16 @@ class ArmDriverCore:
     def ready(self) -> bool:
         return self.hold_q is not None
 
-    def on_feedback(self, q: F64, stamp_received: float, now: float) -> None:
+    def on_feedback(self, q: F64, stamp_received: float, now: float, sampled: float | None = None) -> None:
+        """A measurement; ``sampled``: when the arm took it (tracking is judged against the
+        reference then: a sample 30 ms old in a 10 rad/s swing is 0.3 rad behind the reference now)."""
         if self.hold_q is None:
             self.hold_q = np.clip(np.asarray(q, dtype=float), self.q_min, self.q_max)
         self.last_feedback = stamp_received
         if self.fault.startswith("no feedback"):
             self.fault = ""
-        ref, _, _ = self.reference(now)
+        t_ref = now if sampled is None else min(max(sampled, now - self.cfg.feedback_timeout_s), now)
+        ref, _, _ = self.reference(t_ref)
         err = np.abs(np.asarray(q) - ref)
         j = int(np.argmax(err))
         if err[j] > self.cfg.max_tracking_error_rad and self.safe is None:
@@ -178,6 +181,12 @@ class ArmDriverCore:
             return r.knots.evaluate(now - r.start)
         q = self.hold_q if self.hold_q is not None else np.zeros(7)
         return q.copy(), np.zeros(7), np.zeros(7)
+
+    def reference_limited(self, t: float) -> tuple[F64, F64, F64]:
+        """The reference at ``t`` (ahead of the last ``setpoint``), within the limits, changing nothing."""
+        q, qd, qdd = self.reference(t)
+        return (np.clip(q, self.q_min, self.q_max), np.clip(qd, -self.v_max, self.v_max),
+                np.clip(qdd, -self.a_max, self.a_max))
 
     def setpoint(self, now: float) -> tuple[F64, F64, F64] | None:
         """Advance to ``now`` and return what the joints are told, or None before any feedback."""

@@ -84,7 +84,7 @@ class ArmDriverNode(Node):
             return WamBridgeBackend(st.backend, st.rate_hz, self.ctx.clock.now)
         from esther_arm_driver.sim_arm import SimArmBackend
 
-        return SimArmBackend(self.ctx.bus, self.ctx.keys, self.ctx.clock)
+        return SimArmBackend(self.ctx.bus, self.ctx.keys, self.ctx.clock, st.backend)
 
     def _connect(self) -> None:
         try:
@@ -138,13 +138,18 @@ class ArmDriverNode(Node):
         fb = self.backend.feedback()
         if fb is not None and fb is not self._last_fb:
             self._last_fb = fb
-            self.core.on_feedback(fb.q, fb.received, now)
+            self.core.on_feedback(fb.q, fb.received, now, sampled=fb.sampled)
             if fb.remote_status and not self.core.fault:
                 self.core.enter_safe_hold(now, f"arm controller reports {fb.remote_status}", fault=True)
         sp = self.core.setpoint(now)
+        stamp = now
+        lead = self.backend.setpoint_lead_s
+        if sp is not None and lead > 0.0:
+            stamp = now + lead
+            sp = self.core.reference_limited(stamp)
         if sp is not None:
             try:
-                self.backend.send(now, *sp)
+                self.backend.send(stamp, *sp)
             except ArmBackendError as exc:
                 self.core.enter_safe_hold(now, str(exc), fault=True)
                 self.connected = False

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from esther_arm_driver.backend import ArmBackend, ArmNotConnectedError, Feedback
+from esther_arm_driver.backend import ArmBackend, ArmNotConnectedError, Feedback, SimArmSettings
 from esther_shared import schemas as s
 from esther_shared.bus.core import Bus, Publisher, Subscription
 from esther_shared.clock import Clock
@@ -19,8 +19,9 @@ def _j(v: F64) -> tuple[float, float, float, float, float, float, float]:
 
 
 class SimArmBackend(ArmBackend):
-    def __init__(self, bus: Bus, keys: Keys, clock: Clock) -> None:
+    def __init__(self, bus: Bus, keys: Keys, clock: Clock, settings: SimArmSettings | None = None) -> None:
         self.bus, self.keys, self.clock = bus, keys, clock
+        self.setpoint_lead_s = (settings or SimArmSettings()).setpoint_lead_ms / 1e3
         self._pub: Publisher[s.ArmSetpoint] | None = None
         self._sub: Subscription | None = None
         self._latest: Feedback | None = None
@@ -30,7 +31,8 @@ class SimArmBackend(ArmBackend):
         self._sub = self.bus.subscribe(self.keys.sim_arm_feedback, self._on_feedback, latest_only=True)
 
     def _on_feedback(self, msg: s.ArmFeedback, _key: str) -> None:
-        self._latest = Feedback(self.clock.now(), np.asarray(msg.q, dtype=float), np.asarray(msg.qd, dtype=float))
+        self._latest = Feedback(self.clock.now(), np.asarray(msg.q, dtype=float), np.asarray(msg.qd, dtype=float),
+                                sampled=msg.stamp)
 
     def close(self) -> None:
         if self._sub is not None:

@@ -15,6 +15,7 @@ What the real arm does and the driver has to live with:
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +59,9 @@ class ArmPlant:
     ref_qd: F64 = field(default_factory=lambda: np.zeros(N))
     ref_qdd: F64 = field(default_factory=lambda: np.zeros(N))
     at_stop: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(N, dtype=bool))
+    # Setpoints stamped ahead of the plant's clock (a driver streaming ahead of a slow bus), in stamp
+    # order: each becomes the reference when the plant's clock reaches its stamp.
+    ahead: deque[tuple[float, F64, F64, F64]] = field(default_factory=deque)
 
     @staticmethod
     def at_rest(q: F64 | list[float] | tuple[float, ...], t: float = 0.0,
@@ -69,11 +73,26 @@ class ArmPlant:
 
     def set_reference(self, stamp: float, q: F64 | tuple[float, ...], qd: F64 | tuple[float, ...],
                       qdd: F64 | tuple[float, ...]) -> None:
-        """A setpoint from the driver (schemas.ArmSetpoint), valid from ``stamp``."""
-        self.ref_stamp = float(stamp)
-        self.ref_q = np.asarray(q, dtype=float).reshape(N).copy()
-        self.ref_qd = np.asarray(qd, dtype=float).reshape(N).copy()
-        self.ref_qdd = np.asarray(qdd, dtype=float).reshape(N).copy()
+        """A setpoint from the driver (schemas.ArmSetpoint), valid from ``stamp``: at once if that is
+        not after the plant's clock, else when the clock gets there (a later setpoint for an earlier
+        time replaces those queued after it: the driver changed its plan)."""
+        ref = (float(stamp), np.asarray(q, dtype=float).reshape(N).copy(),
+               np.asarray(qd, dtype=float).reshape(N).copy(), np.asarray(qdd, dtype=float).reshape(N).copy())
+        if ref[0] > self.t:
+            while self.ahead and self.ahead[-1][0] >= ref[0]:
+                self.ahead.pop()
+            last = self.ahead[-1] if self.ahead else (self.ref_stamp, self.ref_q, self.ref_qd, self.ref_qdd)
+            if not (ref[2].any() or ref[3].any() or last[2].any() or last[3].any()) and \
+                    np.array_equal(ref[1], last[1]):
+                return  # the same hold again: nothing to queue (and the plant can rest)
+            self.ahead.append(ref)
+            return
+        self.ahead.clear()
+        self.ref_stamp, self.ref_q, self.ref_qd, self.ref_qdd = ref
+
+    def _promote(self, t: float) -> None:
+        while self.ahead and self.ahead[0][0] <= t:
+            self.ref_stamp, self.ref_q, self.ref_qd, self.ref_qdd = self.ahead.popleft()
 
     def __post_init__(self) -> None:
         p = self.params
@@ -85,6 +104,8 @@ class ArmPlant:
         self._zero = np.zeros(N)
 
     def reference(self, t: float) -> tuple[F64, F64, F64]:
+        if self.ahead:
+            self._promote(t)
         if self.ref_stamp is None:
             return self.ref_q, self._zero, self._zero
         tau = min(max(t - self.ref_stamp, 0.0), self.params.max_extrapolation_s)

@@ -204,7 +204,7 @@ class World:
     def _arm_settled(self) -> bool:
         """At rest on a still reference: nothing to integrate (the PD's tail is below 1 um)."""
         a = self.arm
-        if a.ref_stamp is not None and (a.ref_qd.any() or a.ref_qdd.any()):
+        if a.ahead or (a.ref_stamp is not None and (a.ref_qd.any() or a.ref_qdd.any())):
             return False
         return bool(np.abs(a.qd).max() < 1e-7 and np.abs(a.q - a.ref_q).max() < 1e-6 and np.abs(a.acc).max() < 1e-6)
 

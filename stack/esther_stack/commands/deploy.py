@@ -9,7 +9,7 @@ import typer
 import yaml
 
 from esther_stack.cli import app
-from esther_stack.match import MatchConfig, service_plan
+from esther_stack.match import MatchConfig, real_time, service_plan
 
 deploy_app = typer.Typer(help="Deployment: configuration for the containers.", no_args_is_help=True)
 app.add_typer(deploy_app, name="deploy")
@@ -19,7 +19,7 @@ SIM_ENDPOINT = "tcp/127.0.0.1:7447"  # every container shares the host's network
 
 def sim_configs(trials: int, scenario: str = "court-8m", endpoint: str = SIM_ENDPOINT) -> dict[str, dict[str, Any]]:
     """Settings file per service of the simulated compose (deploy/sim/compose.yaml)."""
-    cfg = MatchConfig(scenario=scenario, trials=trials, vision="images")
+    cfg = real_time(MatchConfig(scenario=scenario, trials=trials, vision="images"))
     out = {}
     for name, _service, settings in service_plan(cfg):
         out[name] = dict(settings, bus={"robot": cfg.robot, "connect": [endpoint]})

@@ -21,6 +21,7 @@ from esther_stack.match import (
     MatchConfig,
     latency_summary,
     plane_x,
+    real_time,
     run_blocks,
     service_plan,
 )
@@ -93,9 +94,7 @@ def sim(  # noqa: PLR0917 - typer options
     folder.mkdir(parents=True, exist_ok=True)
     cfg = MatchConfig(scenario=scen, trials=trials, seed=seed, vision="images", resolution=resolution.upper(),  # type: ignore[arg-type]
                       with_lidar=lidar)
-    # Twelve processes on two cores deliver a message in 5-100 ms (a court's onboard computer: ~1 ms):
-    # the arm's commands start this far ahead so that they reach the driver before their start.
-    cfg.overrides.setdefault("strategizer", {})["command_lead_ms"] = 80.0
+    real_time(cfg)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     keys = Keys(cfg.robot)
     log = TrialLog(px)
