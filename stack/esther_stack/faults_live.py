@@ -443,14 +443,20 @@ def router_restart_on(st: LiveStack, after_trials: int, outage_s: float = 3.0) -
                         and all(m.mode != s.RobotMode.AUTONOMOUS for _, m in modes_after))
     executing = [f"{t - t_kill:.2f} s: plan {p}" for t, a, p in arm_after if a == s.ArmStatus.EXECUTING]
     t_ask = time.time()
-    ok, why = st.request_mode(s.RobotMode.AUTONOMOUS)
+    refusals: list[str] = []
+    for _ in range(5):  # as the operator of esther sim: ask again (a loaded machine may stall the driver)
+        ok, why = st.request_mode(s.RobotMode.AUTONOMOUS)
+        if ok:
+            break
+        refusals.append(why)
+        time.sleep(1.0)
     t_auto = time.time() if ok else None
     st.operator = True
     world_log = st.sup.log_dir / "sim.log"
     base_log = st.sup.log_dir / "base_driver.log"
     return {
         "t_kill": t_kill, "t_restart": t_restart, "t_alive": t_alive, "t_data": t_data, "t_ask": t_ask,
-        "t_auto": t_auto, "auto_refused": "" if ok else why, "speed_at_kill": speed, "mode_before": mode_before,
+        "t_auto": t_auto, "auto_refused": "; ".join(refusals), "speed_at_kill": speed, "mode_before": mode_before,
         "idle_until_asked": idle_until_asked, "last_mode": last_mode, "executing_before_request": executing,
         "t_base_left_autonomy": first_log(base_log, t_kill, "leaving autonomous mode"),
         "t_odrive_watchdog": first_log(world_log, t_kill, "chair motors: no setpoint"),
@@ -522,8 +528,9 @@ def router_result(seen: dict[str, Any], trials: int, success: float | None, clea
           "wires the driver's zero command through at once); every service alive again "
           f"{_since(seen['t_alive'], seen['t_restart'])} s after the restart, data "
           f"{_since(seen['t_data'], seen['t_restart'])} s; autonomy granted "
-          f"{_since(seen['t_auto'], seen['t_ask'])} s after the explicit request; success {_pct(success)} vs "
-          f"clean {_pct(clean)} (the trials during the outage are lost by design)",
+          f"{_since(seen['t_auto'], seen['t_ask'])} s after the explicit request"
+          + (f" (refused first: {seen['auto_refused']})" if seen["auto_refused"] else "")
+          + f"; success {_pct(success)} vs clean {_pct(clean)} (the trials during the outage are lost by design)",
     )
 
 

@@ -128,6 +128,15 @@ class StrategizerNode(Node):
                       latest_only=True)
         bus.subscribe(k.ball_prediction, self._on_prediction, latest_only=True)
         self.ctx.scheduler.call_every(1.0 / st.tick_rate_hz, lambda: self._emit(self.core.tick(self.ctx.clock.now())))
+        # The mode is the base driver's: its liveliness token gone (the driver died, or this service lost
+        # the router) makes the last mode heard stale, so idle until the driver reports one again.
+        bus.watch_alive(f"{k.root}/alive/base_driver/*", self._on_driver_alive)
+
+    def _on_driver_alive(self, _key: str, alive: bool) -> None:
+        if not alive:
+            now = self.ctx.clock.now()
+            self._emit(self.core.on_mode(s.ModeState(stamp=now, mode=s.RobotMode.IDLE, source="bus",
+                                                     reason="base driver lost (process or router)"), now))
 
     def _on_prediction(self, msg: s.BallPrediction, _key: str) -> None:
         self._emit(self.core.on_prediction(msg, self.ctx.clock.now()))
