@@ -30,6 +30,8 @@ def read_mapping(path: Path) -> dict[str, Any]:
         raise ConfigError(str(path), "<file>", "no such file") from None
     except OSError as exc:
         raise ConfigError(str(path), "<file>", exc.strerror or str(exc)) from None
+    except UnicodeDecodeError:
+        raise ConfigError(str(path), "<file>", "not UTF-8 text") from None
     try:
         data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:

@@ -106,8 +106,37 @@ def _register() -> None:
 _register()
 
 
+def expected_error(exc: BaseException) -> str | None:
+    """One line for an error a user's input causes (a bad file, a bad setting, a bad message); None
+    for anything else, which is a bug and keeps its traceback."""
+    import json
+
+    import yaml
+    from pydantic import ValidationError
+
+    from esther_shared.config import ConfigError
+    from esther_shared.schemas import MessageError
+
+    if isinstance(exc, ValidationError):
+        err = exc.errors(include_url=False)[0]
+        where = ".".join(str(p) for p in err.get("loc", ())) or "<input>"
+        return f"invalid {exc.title}: {where}: {err.get('msg', 'invalid')}"
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror or exc}"
+    if isinstance(exc, ConfigError | MessageError | OSError | UnicodeDecodeError | json.JSONDecodeError
+                  | yaml.YAMLError):
+        return " ".join(str(exc).split())
+    return None
+
+
 def main() -> None:
     try:
         app()
     except KeyboardInterrupt:
         sys.exit(130)
+    except Exception as exc:
+        msg = expected_error(exc)
+        if msg is None:
+            raise
+        typer.echo(f"error: {msg[:500]}", err=True)
+        sys.exit(2)

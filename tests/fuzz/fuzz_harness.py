@@ -46,13 +46,13 @@ def discover() -> Iterator[dict[str, Declared]]:
         found.setdefault(self.name, Declared()).services.append(service)
         return serve0(self, service, handler)
 
-    MemoryBus.subscribe = subscribe
-    MemoryBus.serve = serve
+    MemoryBus.subscribe = subscribe  # type: ignore[method-assign, assignment]
+    MemoryBus.serve = serve  # type: ignore[method-assign]
     try:
         yield found
     finally:
-        MemoryBus.subscribe = sub0
-        MemoryBus.serve = serve0
+        MemoryBus.subscribe = sub0  # type: ignore[method-assign]
+        MemoryBus.serve = serve0  # type: ignore[method-assign]
 
 
 def concrete_keys(expr: str) -> list[str]:
@@ -67,7 +67,8 @@ def concrete_keys(expr: str) -> list[str]:
     return out
 
 
-def node(h: Harness, service: str) -> Attached:
+def node(h: Harness, service: str) -> Any:
+    """The attached node of ``service`` (typed loosely: tests read each node's own state)."""
     return next(a for a in h.nodes if a.node.service == service)
 
 

@@ -135,3 +135,36 @@ def test_every_subscriber_rejects_counts_and_still_works(record_tally: Any) -> N
     assert node(f.h, "base_driver").node.mode == s.RobotMode.ESTOP
     assert arm[-1].status == s.ArmStatus.SAFE_HOLD
     assert errors(f.h) == err0
+
+
+@pytest.mark.slow
+def test_camera_rig_subscriber(record_tally: Any) -> None:
+    """The rig (not in the model-detection match) beside the world: its truth feed fuzzed, then it
+    must still detect the ball in its rendered frames."""
+    from esther_camera_rig.node import CameraRigNode
+    from esther_sim.node import WorldNode, WorldSettings
+
+    with discover() as found:
+        h = Harness(seed=2)
+        h.add(WorldNode, WorldSettings(trials=1, first_launch_s=0.5, wait_for_autonomous=False, with_lidar=False))
+        rig = h.add(CameraRigNode, CameraRigNode.settings_model.model_validate(
+            {"instance": "rig1", "camera": {"type": "sim", "layout": "court", "resolution": "HD", "fps": 25.0}}))
+        h.run_for(0.2)
+    a = node(h, "camera_rig")
+    decl = found[a.ctx.bus.name]
+    assert decl.topics
+    err0 = errors(h)
+    tally = Tally("subscriber camera_rig")
+    keys = [(k, model) for expr, model in decl.topics for k in concrete_keys(expr)]
+    for i, (key, model) in enumerate(keys):
+        mut = Mutator(np.random.default_rng([3, i]), [encode(EXAMPLES[model])])
+        feed(h, a, key, itertools.chain(fixed_cases(EXAMPLES[model]), mut),
+             n_malformed=math.ceil(N_INPUTS / len(keys)), tally=tally)
+    tally.notes = f"{len(keys)} keys"
+    record_tally(tally)
+    assert tally.rejected >= N_INPUTS
+    dets: list[s.BallDetection] = []
+    h.bus("watch").subscribe(h.nodes[0].ctx.keys.detection("rig1"), lambda m, _k: dets.append(m))
+    h.run_for(2.5)  # the ball is launched at 0.5 s and flies past the rigs
+    assert errors(h) == err0
+    assert dets and rig.published > 0, "the rig detected nothing after the fuzz"

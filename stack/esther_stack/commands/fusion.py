@@ -117,6 +117,8 @@ def replay(
     r = run_replay(detections, plane_x, out, rate_hz, trajectory=not no_trajectory)
     for e in r.errors:
         typer.echo(f"skipped {e}", err=True)
+    if r.detections == 0:
+        raise fail(f"no valid detection in {detections} ({r.bad_lines} unreadable lines)")
     typer.echo(f"{r.detections} detections ({r.bad_lines} unreadable lines skipped, {r.rejected} rejected by the "
                f"fusion) -> {r.predictions} predictions in {out}", err=True)
 
