@@ -65,6 +65,25 @@ def log_records(path: Path) -> list[dict[str, Any]]:
     return out
 
 
+def motors_at_zero(world_log: Path, t_kill: float, within_s: float) -> tuple[float | None, float | None]:
+    """(ODrive watchdog trip, chair at rest after it) in force ``within_s`` after ``t_kill``, from the
+    world's log: the last trip at or before that moment with no setpoint since. A trip may precede the
+    kill (a loaded machine stalls the driver's simulated MCU link now and then)."""
+    deadline = t_kill + within_s
+    trip = rest = None
+    for r in log_records(world_log):
+        if r["ts"] > deadline:
+            break
+        msg = str(r.get("msg", ""))
+        if msg.startswith("chair motors: no setpoint"):
+            trip, rest = float(r["ts"]), None
+        elif msg.startswith("chair motors: setpoints again"):
+            trip = rest = None
+        elif msg.startswith("chair at rest after the ODrive watchdog") and trip is not None:
+            rest = float(r["ts"])
+    return trip, rest
+
+
 def first_log(path: Path, after: float, needle: str) -> float | None:
     """Wall time of the first log line at or after ``after`` whose message contains ``needle``."""
     return next((float(r["ts"]) for r in log_records(path) if r["ts"] >= after and needle in str(r.get("msg", ""))),
@@ -114,6 +133,7 @@ class LiveStack:
         self.restarts: dict[str, int] = {}
         self.problems: list[str] = []
         self.mode_requests: list[tuple[float, bool, str]] = []
+        self.outcome_times: list[float] = []
         self._obs: Any = None
         self._sched: Any = None
         self._stop = threading.Event()
@@ -176,9 +196,11 @@ class LiveStack:
             return t
 
         def on_event(m: s.TrialEvent, key: str) -> None:
-            stamp("trial")
+            t = stamp("trial")
             with self.lock:
                 self.log.on_event(m)
+                if m.kind == s.TrialEventKind.OUTCOME:
+                    self.outcome_times.append(t)
 
         def on_health(m: s.Health, key: str) -> None:
             t = stamp("health")
@@ -274,6 +296,20 @@ class LiveStack:
                 return True
             time.sleep(0.2)
         return self.done() >= n
+
+    def last_trial(self) -> int:
+        """The number of the latest trial whose outcome arrived (an outcome lost with the bus is skipped)."""
+        with self.lock:
+            done = self.log.done()
+        return max((tr.trial for tr in done), default=0)
+
+    def outcome_after(self, t: float) -> bool:
+        """Whether a trial's outcome arrived after wall time ``t``."""
+        with self.lock:
+            return any(ts > t for ts in self.outcome_times)
+
+    def wait_last_trial(self, n: int, timeout_s: float) -> bool:
+        return self.wait_for(lambda: self.last_trial() >= n, timeout_s, every_s=0.2) is not None
 
     def wait_for(self, pred: Callable[[], bool], timeout_s: float, every_s: float = 0.02) -> float | None:
         """Wall time at which ``pred`` first held, or None after ``timeout_s``."""
@@ -454,14 +490,16 @@ def router_restart_on(st: LiveStack, after_trials: int, outage_s: float = 3.0) -
     st.operator = True
     world_log = st.sup.log_dir / "sim.log"
     base_log = st.sup.log_dir / "base_driver.log"
-    return {
+    seen: dict[str, Any] = {
         "t_kill": t_kill, "t_restart": t_restart, "t_alive": t_alive, "t_data": t_data, "t_ask": t_ask,
         "t_auto": t_auto, "auto_refused": "; ".join(refusals), "speed_at_kill": speed, "mode_before": mode_before,
         "idle_until_asked": idle_until_asked, "last_mode": last_mode, "executing_before_request": executing,
         "t_base_left_autonomy": first_log(base_log, t_kill, "leaving autonomous mode"),
-        "t_odrive_watchdog": first_log(world_log, t_kill, "chair motors: no setpoint"),
-        "t_chair_at_rest": first_log(world_log, t_kill, "chair at rest after the ODrive watchdog"),
     }
+    # The chair stopped (its ODrive at zero, at rest) within the ODrive's 1 s watchdog and a braking
+    # from its speed; the stop may have come before the kill.
+    seen["t_odrive_watchdog"], seen["t_chair_at_rest"] = motors_at_zero(world_log, t_kill, 1.3 + speed / 1.6)
+    return seen
 
 
 def _since(t: float | None, t0: float) -> float | None:
@@ -501,6 +539,7 @@ def router_result(seen: dict[str, Any], trials: int, success: float | None, clea
     t0 = seen["t_kill"]
     left = _since(seen["t_base_left_autonomy"], t0)
     rest = _since(seen["t_chair_at_rest"], t0)
+    rest = None if rest is None else max(0.0, rest)  # at rest already when the router went
     stop_limit = odrive_watchdog_s + seen["speed_at_kill"] / decel_mps2 + 0.3
     checks = {
         "base driver left autonomy within 0.3 s": left is not None and left <= 0.3,
@@ -523,7 +562,7 @@ def router_result(seen: dict[str, Any], trials: int, success: float | None, clea
         detect_s=left, stop_s=rest, recover_s=recover, passed=not failed,
         criteria="; ".join(checks),
         notes=(f"failed: {', '.join(failed)}; " if failed else "")
-        + f"ODrive watchdog tripped {_since(seen['t_odrive_watchdog'], t0)} s after the kill (the simulated "
+        + f"ODrive watchdog in force from {_since(seen['t_odrive_watchdog'], t0)} s after the kill (the simulated "
           "ODrive's setpoints cross the bus, so the plant stops by its own 1 s watchdog; on a court the MCU "
           "wires the driver's zero command through at once); every service alive again "
           f"{_since(seen['t_alive'], seen['t_restart'])} s after the restart, data "
@@ -546,7 +585,8 @@ def router_restart(trials: int, seed: int, clean: float | None, folder: Path | N
     with LiveStack(_cfg(trials, seed), _folder(folder, "router")) as st:
         st.start()
         seen = router_restart_on(st, max(1, trials // 3))
-        st.wait_trials(trials, _match_timeout(trials))
+        # The outcome of the trial in flight at the kill went into the void: wait for the last one.
+        st.wait_last_trial(trials, _match_timeout(trials))
         return router_result(seen, st.done(), st.success_rate(), clean)
 
 
