@@ -4,6 +4,14 @@ Each scenario runs the simulated match (``esther_stack.match``) on the same seed
 clean run, injects one fault, and returns a :class:`FaultResult`. ``esther bench faults`` runs
 them (and the live, real-process scenarios of ``esther_stack.faults_live``) into a
 :class:`FaultReport`.
+
+The match renders images (``vision="images"``): the six camera-rig nodes are real, so a rig can be
+killed (``Harness.remove``) and started fresh, its clock moved (its ``OffsetClock``) or its
+simulated camera frozen or unplugged (``SimCamera.inject_fault``). Faults start right after a
+trial's outcome (no ball in the air), at about 1/3 of the match, and end at about 2/3. Detection
+is read on the bus as the services publish it: the fusion's health (its rig watch) for lost rigs
+and clocks, each rig's own health for its camera. "Unsafe" is an arm fault or a driver in error,
+counted against the clean run's.
 """
 
 from __future__ import annotations
