@@ -46,13 +46,14 @@ def discover() -> Iterator[dict[str, Declared]]:
         found.setdefault(self.name, Declared()).services.append(service)
         return serve0(self, service, handler)
 
-    MemoryBus.subscribe = subscribe  # type: ignore[method-assign, assignment]
-    MemoryBus.serve = serve  # type: ignore[method-assign]
+    patches: dict[str, Any] = {"subscribe": subscribe, "serve": serve}
+    for name, fn in patches.items():
+        setattr(MemoryBus, name, fn)
     try:
         yield found
     finally:
-        MemoryBus.subscribe = sub0  # type: ignore[method-assign]
-        MemoryBus.serve = serve0  # type: ignore[method-assign]
+        for name, fn in (("subscribe", sub0), ("serve", serve0)):
+            setattr(MemoryBus, name, fn)
 
 
 def concrete_keys(expr: str) -> list[str]:
