@@ -451,7 +451,11 @@ def router_restart_on(st: LiveStack, after_trials: int, outage_s: float = 3.0) -
     """SIGKILL the router while the chair moves (after ``after_trials`` trials), start it again
     ``outage_s`` later, check the robot is idle until asked, then ask for autonomy again."""
     st.wait_trials(after_trials, _match_timeout(after_trials))
-    st.wait_for(lambda: st.chair_speed() > 0.1, 20.0, every_s=0.005)  # mid-move if it moves at all
+    # Mid-move and autonomous if it comes to that (a loaded machine drops autonomy now and then: the
+    # operator asks again within 2 s).
+    if st.wait_for(lambda: st.mode() == s.RobotMode.AUTONOMOUS and st.chair_speed() > 0.1, 20.0,
+                   every_s=0.005) is None:
+        st.wait_for(lambda: st.mode() == s.RobotMode.AUTONOMOUS, 10.0)
     speed = st.chair_speed()
     st.operator = False
     mode_before = st.mode()
