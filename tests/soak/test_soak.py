@@ -53,6 +53,8 @@ def test_rss_of_this_process() -> None:
 @pytest.mark.slow
 def test_short_soak_measures_every_service(tmp_path: Path) -> None:
     report, smp = run_soak(0.5, sample_s=2.0, warmup_s=5.0, folder=tmp_path)
+    time.sleep(0.5)
+    assert [p.pid for p in psutil.process_iter(["cmdline"]) if str(tmp_path) in " ".join(p.info["cmdline"] or [])] == []
     assert not report.problems, report.problems
     names = {m.name for m in report.memory}
     assert {"router", "sim", "fusion", "strategizer", "base_driver", "arm_driver", "rig1", "rig6"} <= names
