@@ -224,5 +224,7 @@ def summary_lines(r: SoakReport) -> list[str]:
 def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
     out = r.model_dump(mode="json")
     out["rss_kib"] = dict(smp.rss)
+    # (t, uptime_s, count, latency p50, p99) per topic: the rates over time, for a decay's diagnosis
+    out["topic_samples"] = dict(smp.topics)
     out["trials_over_time"] = smp.trials
     return out
