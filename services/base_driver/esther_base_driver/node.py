@@ -194,6 +194,10 @@ class BaseDriverNode(Node):
         ctx.bus.subscribe(k.estop, self.on_estop)
         ctx.bus.subscribe(k.estop_release, self.on_estop_release)
         ctx.bus.serve(k.mode_request, self.on_mode_request)
+        # Autonomy follows the strategizer's liveliness: its token vanishes when it dies and when this
+        # driver loses the router (every remote token goes with the session's router).
+        self.planners: set[str] = set()
+        ctx.bus.watch_alive(f"{k.root}/alive/strategizer/*", self.on_planner_alive)
         if st.use_sim_imu:
             ctx.bus.subscribe(k.sim_chair_imu, self.on_imu)
         if st.lidar.enabled:
@@ -311,6 +315,17 @@ class BaseDriverNode(Node):
                 self.ctx.log.warning("map localization relocked: the filter was %.1f cm off",
                                      100 * math.hypot(d[-1, 0], d[-1, 1]))
                 self._gated = []
+
+    def on_planner_alive(self, key: str, alive: bool) -> None:
+        """No strategizer left (its process, or the bus, lost): leave autonomy; a new request is needed."""
+        if alive:
+            self.planners.add(key)
+            return
+        self.planners.discard(key)
+        if not self.planners and self.requested == s.RobotMode.AUTONOMOUS:
+            self.requested = s.RobotMode.IDLE
+            self.ctx.log.warning("strategizer gone (its process or the router): leaving autonomous mode")
+            self._update_mode("bus", "strategizer lost (process or router)")
 
     def on_estop(self, msg: s.EStop, key: str) -> None:
         if msg.engaged:
