@@ -3,8 +3,9 @@ remote liveliness token vanishes with the router), and comes back only on a new 
 
 from __future__ import annotations
 
-from esther_shared import schemas as s
 from test_node import Rig
+
+from esther_shared import schemas as s
 
 
 def test_strategizer_gone_drops_autonomy_until_a_new_request() -> None:
