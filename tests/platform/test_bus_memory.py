@@ -85,3 +85,18 @@ def test_query_and_liveliness() -> None:
     tok.undeclare()
     sched.run_until(0.2)
     assert changes == [(K.alive("fusion", "0"), True), (K.alive("fusion", "0"), False)]
+
+
+def test_a_stamp_far_off_the_clock_does_not_spoil_the_latency_figures() -> None:
+    sched = VirtualScheduler()
+    net = MemoryNetwork()
+    a, b = net.bus("a", sched), net.bus("b", sched)
+    b.subscribe(K.all_detections, lambda m, key: None)
+    pub = a.publisher(K.detection("r"))
+    sched.run_until(1.0)
+    pub.put(DET.model_copy(update={"stamp": 0.99}))
+    pub.put(DET.model_copy(update={"stamp": -1e306, "seq": 2}))
+    sched.run_until(2.0)
+    (st,) = [t for t in b.stats.snapshot() if t.direction == "in" and t.key == K.detection("r").key]
+    assert st.count == 2
+    assert st.latency_p99_ms is not None and 0.0 < st.latency_p99_ms < 100.0

@@ -95,7 +95,9 @@ class BusStats:
             c = self._get(key, "in")
             c.count += 1
             c.window_count += 1
-            if latency_s is not None:
+            # A stamp far off the clock (valid per schema, e.g. -1e306) is no latency: it would turn
+            # the percentiles into NaN. Beyond an hour either way it is not counted.
+            if latency_s is not None and abs(latency_s) < 3600.0:
                 c.latencies_ms.append(latency_s * 1e3)
 
     def rejected(self, key: str, err: MessageError) -> None:
