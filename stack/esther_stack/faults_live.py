@@ -36,7 +36,7 @@ from typing import Any
 from esther_shared import schemas as s
 from esther_shared.keys import Keys
 from esther_stack.faults import WITHIN_POINTS, FaultResult
-from esther_stack.match import RIG_IDS, MatchConfig, plane_x, service_plan
+from esther_stack.match import RIG_IDS, MatchConfig, plane_x, real_time, service_plan
 from esther_stack.report import TrialLog
 from esther_stack.supervisor import Managed, Supervisor
 
@@ -383,10 +383,8 @@ class LiveStack:
 
 
 def _cfg(trials: int, seed: int, scenario: str = "court-8m") -> MatchConfig:
-    cfg = MatchConfig(scenario=scenario, trials=trials, seed=seed, vision="images", resolution="HD")
-    # As esther sim: twelve processes on two cores take 5-100 ms to deliver a message.
-    cfg.overrides.setdefault("strategizer", {})["command_lead_ms"] = 80.0
-    return cfg
+    # As esther sim: twelve processes on two cores take 5-100 ms to deliver a message (match.real_time).
+    return real_time(MatchConfig(scenario=scenario, trials=trials, seed=seed, vision="images", resolution="HD"))
 
 
 def _match_timeout(trials: int) -> float:

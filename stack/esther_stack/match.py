@@ -205,7 +205,16 @@ class ShardedResult:
 
 
 def _run_block(cfg: MatchConfig) -> tuple[dict[int, Any], float, float]:
-    m = run_harness(cfg)
+    import logging
+
+    # The services' warnings (a relock, a rig's clock) belong in a match's logs, not in the benchmark's table.
+    log = logging.getLogger("esther")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        m = run_harness(cfg)
+    finally:
+        log.setLevel(level)
     return m.log.trials, m.wall_s, m.harness.now
 
 
