@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from esther_fusion.bounce_learn import BounceLearnConfig, BounceLearner, measure_bounce
 from esther_fusion.dynamics import BallModel, step
@@ -64,3 +65,17 @@ def test_a_measurement_far_from_the_belief_is_rejected() -> None:
         lr.observe(ts[i - 50], xs[i - 50], ts[i + 60], xs[i + 60])
     assert lr.measured == 4 and lr.rejected == 1
     assert "from 4 bounces (1 rejected)" in lr.summary()
+
+
+def test_one_odd_bounce_does_not_move_the_model_three_that_agree_do() -> None:
+    """The model is the weighted median of the prior (two bounces' worth) and the measurements."""
+    lr = BounceLearner(BounceLearnConfig(), BallModel())
+    odd = dataclasses.replace(BallModel(), restitution=0.86)
+    ts, xs = _flight(odd, X0, 1.6)
+    i = int(np.argmax(np.diff(np.sign(xs[:, 5])) > 0))
+    assert lr.observe(ts[i - 50], xs[i - 50], ts[i + 60], xs[i + 60])
+    assert lr.means()[0] == pytest.approx(0.71, abs=1e-9)
+    assert lr.stds()[0] > 0.06  # but the belief is less sure
+    for _ in range(2):
+        lr.observe(ts[i - 50], xs[i - 50], ts[i + 60], xs[i + 60])
+    assert lr.means()[0] == pytest.approx(0.86, abs=0.01)

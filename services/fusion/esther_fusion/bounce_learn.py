@@ -35,10 +35,16 @@ _BOUNDS = ((0.3, 0.98), (0.0, 1.5), (0.0, 1.0))
 @dataclass(frozen=True)
 class BounceLearnConfig:
     enabled: bool = True
-    # Fixes after the bounce before it is measured: 12 (~0.1 s of six rigs) pin the velocity to a few cm/s.
-    after_detections: int = 12
-    # The configured model counts as this many bounces: it steers the first few, not the next hundred.
-    prior_weight: float = 1.0
+    # Fixes after the bounce before it is measured: 30 (~0.2 s of six rigs; the plane is ~0.45 s after
+    # the bounce). After 12 the estimate still leans on the model's own bounce: measured through it,
+    # e drifted from 0.71 to 0.81 over five balls of one court-8m block and the next balls were
+    # predicted 0.3 m high; after 30 the same balls measure 0.72.
+    after_detections: int = 30
+    # The configured model counts as this many bounces in a weighted median of it and the measured
+    # ones: one odd bounce (a ball unlike the others, a fit gone wrong) does not move the model, three
+    # that agree do. With a mean and weight 1, one bounce measured at e 0.90 moved e from 0.71 to
+    # 0.81, and nine balls in a row were then predicted 0.3 m high.
+    prior_weight: float = 2.0
     # Floors: the ball-to-ball spread a court never goes below (new vs worn balls, the court's patches).
     min_std: tuple[float, float, float] = (0.008, 0.015, 0.02)
     # Velocity noise of a measured bounce, m/s: the weight of the data against the prior in one fit.
@@ -57,13 +63,28 @@ class ParamBelief:
     total: float = 0.0
     total_sq: float = 0.0
 
+    values: list[float] = field(default_factory=list)
+
     def mean(self, w0: float) -> float:
-        return (w0 * self.prior + self.total) / (w0 + self.n)
+        """The weighted median of the prior (weight ``w0``) and the measurements (one each)."""
+        if not self.values:
+            return self.prior
+        pts = sorted([(self.prior, w0)] + [(v, 1.0) for v in self.values])
+        half = 0.5 * (w0 + len(self.values))
+        cum = 0.0
+        for i, (v, w) in enumerate(pts):
+            cum += w
+            if cum > half + 1e-9:
+                return v
+            if abs(cum - half) <= 1e-9:
+                return 0.5 * (v + pts[i + 1][0])
+        return pts[-1][0]
 
     def std(self, w0: float, floor: float) -> float:
         m = self.mean(w0)
-        # weighted second moment about the mean: prior spread plus the measurements' own
-        ss = w0 * (self.prior_std**2 + (self.prior - m) ** 2) + self.total_sq - 2.0 * m * self.total + self.n * m * m
+        # the prior's spread plus the measurements' own about the median (a prior the data outvote
+        # no longer widens it; one odd measurement does, until others outvote it)
+        ss = w0 * self.prior_std**2 + self.total_sq - 2.0 * m * self.total + self.n * m * m
         var = max(ss, 0.0) / (w0 + self.n)
         return max(math.sqrt(var * (1.0 + 1.0 / (w0 + self.n))), floor)
 
@@ -71,6 +92,7 @@ class ParamBelief:
         self.n += 1
         self.total += v
         self.total_sq += v * v
+        self.values.append(v)
 
 
 @dataclass

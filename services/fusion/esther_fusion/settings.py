@@ -96,9 +96,9 @@ class BounceLearnSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     enabled: bool = _B.enabled
-    # ~0.1 s of six rigs after the bounce: the outgoing velocity to a few cm/s.
+    # ~0.2 s of six rigs after the bounce: the outgoing velocity from the fixes, not the model (bounce_learn.py).
     after_detections: int = Field(default=_B.after_detections, ge=3, le=200)
-    # The configured model.* bounce values count as this many bounces.
+    # The configured model.* bounce values count as this many bounces in a weighted median with the measured ones.
     prior_weight: float = Field(default=_B.prior_weight, gt=0.0, le=1000.0)
     # Spread a court never goes below (ball to ball, patch to patch): restitution, friction, grip share.
     min_std: tuple[float, float, float] = _B.min_std
