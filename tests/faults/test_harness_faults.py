@@ -7,6 +7,7 @@ success rates only loosely, three trials being too few to tell 5 points apart.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -96,7 +97,7 @@ def test_fusion_finds_and_compensates_a_rig_clock_20_ms_ahead() -> None:
                 seq[r] += 1
                 msg = s.BallDetection(rig_id=r, seq=seq[r], stamp=float(tc + offsets[r]), position=tuple(p),
                                       covariance=cov)
-                h.scheduler.call_at(float(tc) + rng.uniform(0.04, 0.1), lambda m=msg, r=r: pubs[r].put(m))
+                h.scheduler.call_at(float(tc) + rng.uniform(0.04, 0.1), functools.partial(pubs[r].put, msg))
         t_start += 3.0 + flight * 0.1
     h.run_until(t_start)
     h.stop()
