@@ -40,7 +40,8 @@ def test_a_stall_longer_than_the_catch_up_is_a_gap_not_a_flood() -> None:
     sched.run_until(0.1)
     link.poll()
     sched.clock.advance(3.0)
-    assert len(link.poll()) <= 2
+    got = link.poll()
+    assert 1 <= len(got) <= 2  # the board's latest loop: the host still hears from it
     link.close()
 
 

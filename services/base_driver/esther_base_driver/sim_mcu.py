@@ -234,7 +234,8 @@ class SimMcuLink(McuLink):
             return
         period = 1.0 / self.settings.loop_rate_hz
         if self._next_t is None or now - self._next_t > MAX_CATCH_UP_S:
-            self._next_t = now
+            # Too long a stall to replay: the board's last loop was just now (its status says so).
+            self._next_t = now if current or self._next_t is None else now - period
         # The loops missed before now; the timer's own (current) loop runs at its time, now.
         while self._next_t <= now - 0.5 * period and self.firmware is not None:
             self._loop(self._next_t)
