@@ -60,7 +60,8 @@ def test_short_soak_measures_every_service(tmp_path: Path) -> None:
     assert {"router", "sim", "fusion", "strategizer", "base_driver", "arm_driver", "rig1", "rig6"} <= names
     assert all(m.first is not None and m.first > 20_000 for m in report.memory)  # KiB: a Python process
     gated = {r.name.split("|")[0] for r in report.rates if r.gated}
-    assert {"sim/0", "base_driver/0", "fusion/0"} <= gated, gated  # periodic topics are judged
+    # Periodic topics are judged (the fusion's outputs follow the balls: in 30 s they may not count as steady).
+    assert {"sim/0", "base_driver/0"} <= gated, gated
     assert any(x.name.startswith("fusion/0|in|") and x.first is not None for x in report.latencies)
     assert len(smp.t) >= 10
 

@@ -161,12 +161,11 @@ def sim(  # noqa: PLR0917 - typer options
         obs.watch_alive(keys.all_alive, lambda k, a: alive.add(k) if a else alive.discard(k))
         obs.subscribe(keys.mode, lambda m, k: mode_now.__setitem__(0, m))
         plan = service_plan(cfg)
-        for name, service, settings in plan:
-            settings = dict(settings, bus={"robot": cfg.robot, "connect": [endpoint]})
-            sup.start_service(name, service, settings)
         expected = {keys.alive(svc, settings.get("instance", "0")) for _, svc, settings in plan}
-        t_up = time.monotonic() + 60.0
         try:
+            for name, service, settings in plan:  # a Ctrl-C while they start is an interruption too
+                sup.start_service(name, service, dict(settings, bus={"robot": cfg.robot, "connect": [endpoint]}))
+            t_up = time.monotonic() + 60.0
             while not expected <= alive and time.monotonic() < t_up:
                 if (deaths := sup.deaths()):
                     died += [f"{d.name} exited with {d.exit_code}:\n{d.log_tail}" for d in deaths]
@@ -206,7 +205,10 @@ def sim(  # noqa: PLR0917 - typer options
         except KeyboardInterrupt:
             died.append("interrupted (Ctrl-C)")
         finally:
-            obs.close()
+            # A session interrupted inside a query can take its time to close: not the operator's.
+            closer = threading.Thread(target=obs.close, daemon=True)
+            closer.start()
+            closer.join(5.0)
             sched.stop()
     if rec is not None:
         rec.close()
