@@ -40,7 +40,7 @@ def test_judging_passes_a_flat_run_and_fails_growth_and_decay() -> None:
     assert not mem[0].ok and mem[0].change is not None and 0.1 < mem[0].change < 0.2
     _, rates, _ = analyse(_samples(0.0, 0.3, 0.0), warmup_s=20.0)
     assert not next(r for r in rates if r.gated).ok
-    _, _, lats = analyse(_samples(0.0, 0.0, 5.0), warmup_s=20.0)
+    _, _, lats = analyse(_samples(0.0, 0.0, 12.0), warmup_s=20.0)  # a queue growing: +12 ms over the run
     assert not next(x for x in lats if x.gated).ok
 
 

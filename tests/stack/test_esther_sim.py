@@ -48,8 +48,10 @@ def test_short_match_completes_and_cleans_up(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_ctrl_c_stops_every_service(tmp_path: Path) -> None:
     report = tmp_path / "interrupted"
+    # A suite started in the background inherits SIGINT ignored, and so would the match: give it the default.
     p = subprocess.Popen([*ESTHER, "sim", "--trials", "50", "--report", str(report), "--no-rerun"],
-                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # noqa: PLW1509
     t_end = time.monotonic() + 120
     while time.monotonic() < t_end and len(_leftovers(str(report / "logs"))) < 11:
         time.sleep(0.5)
