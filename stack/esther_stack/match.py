@@ -103,7 +103,11 @@ def real_time(cfg: MatchConfig) -> MatchConfig:
     not the bus's delay.
     """
     cfg.overrides.setdefault("strategizer", {})["command_lead_ms"] = 120.0
-    cfg.overrides.setdefault("arm_driver", {})["backend"] = {"type": "sim", "setpoint_lead_ms": 40.0}
+    arm = cfg.overrides.setdefault("arm_driver", {})
+    arm["backend"] = {"type": "sim", "setpoint_lead_ms": 40.0}
+    # A command may arrive as late as its lead allows (the driver's default, 100 ms, refused strokes
+    # that were still in time for their start).
+    arm["max_command_delay_ms"] = 120.0
     return cfg
 
 

@@ -7,3 +7,4 @@ bus:
   - tcp/127.0.0.1:7447
   robot: esther
 feedback_timeout_ms: 250.0
+max_command_delay_ms: 120.0
