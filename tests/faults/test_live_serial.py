@@ -5,28 +5,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import psutil
 import pytest
+from procs import leftovers
 
 from esther_stack.faults_live import serial_cut
-
-
-def _leftovers(marker: str) -> list[str]:
-    found = []
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        try:
-            cmd = " ".join(p.info["cmdline"] or [])
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
-        if marker in cmd:
-            found.append(f"{p.info['pid']}: {cmd[:120]}")
-    return found
 
 
 @pytest.mark.slow
 def test_serial_cut_mid_move(tmp_path: Path) -> None:
     r = serial_cut(tmp_path, cut_s=1.5)
-    assert _leftovers(str(tmp_path)) == []  # router and driver stopped
+    assert leftovers(str(tmp_path)) == []  # router and driver stopped
     assert r.passed, f"{r.criteria}\n{r.notes}"
     assert r.stop_s is not None and 0.15 <= r.stop_s <= 0.3  # the firmware's 200 ms watchdog did it
     assert r.detect_s is not None and r.detect_s < 0.5

@@ -9,23 +9,11 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 
-import psutil
 import pytest
+from procs import leftovers
 
 from esther_shared import schemas as s
 from esther_stack.faults_live import LiveStack, _cfg, rig_restart_on, router_restart_on
-
-
-def leftovers(marker: str) -> list[str]:
-    out = []
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        try:
-            cmd = " ".join(p.info["cmdline"] or [])
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
-        if marker in cmd:
-            out.append(f"{p.info['pid']}: {cmd[:120]}")
-    return out
 
 
 @pytest.fixture(scope="module")

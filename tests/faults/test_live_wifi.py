@@ -8,22 +8,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-import psutil
 import pytest
+from procs import leftovers
 
 from esther_stack.faults_live import WifiRelay, wifi_run
-
-
-def _leftovers(marker: str) -> list[str]:
-    found = []
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        try:
-            cmd = " ".join(p.info["cmdline"] or [])
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
-        if marker in cmd:
-            found.append(f"{p.info['pid']}: {cmd[:120]}")
-    return found
 
 
 def test_relay_delays_keeps_order_and_turns_loss_into_delay() -> None:
@@ -71,7 +59,7 @@ def test_relay_delays_keeps_order_and_turns_loss_into_delay() -> None:
 @pytest.mark.slow
 def test_rigs_over_the_wifi_relay_play_the_match(tmp_path: Path) -> None:
     got = wifi_run(2, 0, tmp_path)
-    assert _leftovers(str(tmp_path)) == []
+    assert leftovers(str(tmp_path)) == []
     assert not got["problems"], got["problems"]
     assert got["trials"] == 2  # every trial completed with every rig behind the relay
     assert got["counts"]["connections"] >= 6 and got["counts"]["lost"] > 0

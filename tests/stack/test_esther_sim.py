@@ -11,22 +11,10 @@ import sys
 import time
 from pathlib import Path
 
-import psutil
 import pytest
+from procs import leftovers
 
 ESTHER = [sys.executable, "-m", "esther_stack"]
-
-
-def _leftovers(marker: str) -> list[str]:
-    out = []
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        try:
-            cmd = " ".join(p.info["cmdline"] or [])
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
-            continue
-        if marker in cmd:
-            out.append(f"{p.info['pid']}: {cmd[:120]}")
-    return out
 
 
 @pytest.mark.slow
@@ -42,7 +30,7 @@ def test_short_match_completes_and_cleans_up(tmp_path: Path) -> None:
         assert (report / f).stat().st_size > 0, f
     assert "hit" in r.stderr and "success" in r.stderr  # the Table I summary
     time.sleep(0.5)
-    assert _leftovers(str(report)) == []
+    assert leftovers(str(report)) == []
 
 
 @pytest.mark.slow
@@ -53,11 +41,11 @@ def test_ctrl_c_stops_every_service(tmp_path: Path) -> None:
                          stderr=subprocess.PIPE, text=True, start_new_session=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # noqa: PLW1509
     t_end = time.monotonic() + 120
-    while time.monotonic() < t_end and len(_leftovers(str(report / "logs"))) < 11:
+    while time.monotonic() < t_end and len(leftovers(str(report / "logs"))) < 11:
         time.sleep(0.5)
-    assert len(_leftovers(str(report / "logs"))) >= 11  # every service is running
+    assert len(leftovers(str(report / "logs"))) >= 11  # every service is running
     os.killpg(p.pid, signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode != 0 and "interrupted" in err
     time.sleep(0.5)
-    assert _leftovers(str(report)) == []
+    assert leftovers(str(report)) == []
