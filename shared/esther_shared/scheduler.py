@@ -146,8 +146,10 @@ class ThreadScheduler(Scheduler):
             self._thread.join(timeout_s)
 
     def post(self, fn: Task) -> None:
+        # Due now, not ahead of everything: a flood of deliveries must not starve the timers that
+        # were already due (a control tick, a watchdog) behind it.
         with self._cv:
-            heapq.heappush(self._heap, _Entry(float("-inf"), next(self._seq), fn, Timer()))
+            heapq.heappush(self._heap, _Entry(self.clock.now(), next(self._seq), fn, Timer()))
             self._cv.notify()
 
     def call_at(self, t: float, fn: Task) -> Timer:
