@@ -180,6 +180,23 @@ def test_lidar_sees_the_hall_net_posts_and_through_the_net() -> None:
     assert net.sum() > 20 and behind.sum() > 5  # the mesh returns some beams and passes others
 
 
+def test_a_chair_at_rest_reuses_the_geometry_and_redraws_the_net() -> None:
+    """The second revolution from the same pose takes the solid returns from the first and draws the
+    mesh's returns again: the same ranges as computing everything afresh with the same draws."""
+    hall = load_map()
+    pose = (NET_X_M - 3.0, NET_POST_Y_M - 1.0, 0.0)
+    cached = LidarModel(hall, LidarParams(), np.random.default_rng(4))
+    first, second = cached.scan(pose, pose), cached.scan(pose, pose)
+    fresh = LidarModel(hall, LidarParams(), np.random.default_rng(4))
+    again = fresh.scan(pose, pose)
+    fresh._cache = None  # no reuse: the second revolution's geometry from scratch
+    assert np.array_equal(first, again)
+    assert np.array_equal(second, fresh.scan(pose, pose))
+    assert not np.array_equal(first, second)  # the net's returns were drawn again
+    moved = (pose[0] + 0.5, pose[1], 0.0)
+    assert not np.array_equal(cached.scan(moved, moved)[:100], first[:100])
+
+
 def test_pack_and_unpack_points() -> None:
     pts = np.array([[1.0, 2.0, 3.0], [-4.5, 0.25, 1e3]], dtype=np.float32)
     scan = pack_points(pts, 1.0, 0.05)

@@ -228,6 +228,11 @@ def _min_into(best: F64, rows: NDArray[np.intp], values: F64) -> None:
     best[r] = np.minimum(best[r], np.minimum.reduceat(values, starts, axis=0))
 
 
+# Beams that may pass a porous surface (a net, a fence): column, horizontal distance, geometric hit
+# per ring, probability of a return.
+_Porous = tuple[NDArray[np.intp], F64, NDArray[np.bool_], F64]
+
+
 class LidarModel:
     """Casts a revolution's beams against a :class:`HallMap`."""
 
@@ -261,6 +266,7 @@ class LidarModel:
         self._cz = np.array([(c.bottom_m, c.top_m) for c in hall.cylinders], dtype=float).reshape(-1, 2)
         self._bmin = np.array([b.min for b in hall.boxes], dtype=float).reshape(-1, 3)
         self._bmax = np.array([b.max for b in hall.boxes], dtype=float).reshape(-1, 3)
+        self._cache: tuple[tuple[bytes, bytes], F64, _Porous] | None = None
 
     @property
     def period_s(self) -> float:
@@ -272,8 +278,29 @@ class LidarModel:
 
         Every surface is vertical or horizontal and a column's rings share their origin, so the
         intersections are found in the plane once per column (horizontal distance t) and each
-        ring only checks the height it reaches there, oz + t tan(elevation).
+        ring only checks the height it reaches there, oz + t tan(elevation). A chair standing
+        still fires from the same origins every revolution: the geometry is kept from the last one
+        and only the porous surfaces' returns (nets, fences) are drawn again.
         """
+        p = self.params
+        key = (origins.tobytes(), headings.tobytes())
+        if self._cache is not None and self._cache[0] == key:
+            solid, porous = self._cache[1], self._cache[2]
+        else:
+            solid, porous = self._geometry(origins, headings)
+            self._cache = (key, solid, porous)
+        best = solid.copy()
+        ci, t, ok, prob = porous
+        if len(ci):
+            hit = ok & (self._rng.random((len(ci), p.rings)) < prob[:, None])
+            _min_into(best, ci, np.where(hit, t[:, None], np.inf))
+        r = best / self._cos_el_ring[None, :]
+        r[r > p.max_range_m] = np.inf
+        return r
+
+    def _geometry(self, origins: F64, headings: F64) -> tuple[F64, _Porous]:
+        """(horizontal distance of the nearest solid return per beam, porous candidates: column,
+        distance, geometric hit per ring, hit probability)."""
         p = self.params
         cols = len(headings)
         tan = self._tan_el
@@ -281,6 +308,8 @@ class LidarModel:
         ox, oy, oz = origins[:, 0:1], origins[:, 1:2], origins[:, 2]
         lo = p.min_range_m * self._cos_el_ring  # the blanking range as a horizontal distance, per ring
         best = np.full((cols, p.rings), np.inf)
+        porous_out: _Porous = (
+            np.zeros(0, dtype=np.intp), np.zeros(0), np.zeros((0, p.rings), dtype=bool), np.zeros(0))
 
         # Vertical surfaces (panels, posts): candidates (column, horizontal distance t, bottom, top,
         # hit probability), then one pass over the rings: ring j hits if bottom <= oz + t tan_j <= top.
@@ -313,9 +342,9 @@ class LidarModel:
             lo_tan, hi_tan = ((bottom - zo) * inv)[:, None], ((top - zo) * inv)[:, None]
             ok = (tan[None, :] >= lo_tan) & (tan[None, :] <= hi_tan) & (t[:, None] > lo[None, :])
             porous = prob < 1.0
-            if porous.any():
-                ok[porous] &= self._rng.random((int(porous.sum()), p.rings)) < prob[porous, None]
-            _min_into(best, ci, np.where(ok, t[:, None], np.inf))
+            solid = ~porous
+            _min_into(best, ci[solid], np.where(ok[solid], t[solid, None], np.inf))
+            porous_out = (ci[porous], t[porous], ok[porous], prob[porous])
         if len(self._bmin):
             sx = np.where(np.abs(hx) < 1e-12, 1e-12, hx)
             sy = np.where(np.abs(hy) < 1e-12, 1e-12, hy)
@@ -336,9 +365,7 @@ class LidarModel:
             tf = (self.hall.floor_z_m - origins[:, 2:3]) / np.where(down, self._tan_el, -1.0)[None, :]
             tf = np.where(down[None, :] & (tf > lo[None, :]), tf, np.inf)
             best = np.minimum(best, tf)
-        r = best / self._cos_el_ring[None, :]
-        r[r > p.max_range_m] = np.inf
-        return r
+        return best, porous_out
 
     def scan(self, pose_start: tuple[float, float, float], pose_end: tuple[float, float, float],
              ) -> NDArray[np.float32]:
