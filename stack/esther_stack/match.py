@@ -103,11 +103,25 @@ def real_time(cfg: MatchConfig) -> MatchConfig:
     not the bus's delay.
     """
     cfg.overrides.setdefault("strategizer", {})["command_lead_ms"] = 120.0
+    # The arm's loop and the world's arm feedback at 250 Hz instead of the WAM's 500: half the
+    # messages of the busiest stream on a saturated machine (a stroke's setpoints are interpolated
+    # between the driver's ticks by the plant either way).
+    cfg.overrides.setdefault("sim", {})["arm_feedback_rate_hz"] = 250.0
     arm = cfg.overrides.setdefault("arm_driver", {})
+    arm["rate_hz"] = 250.0
     arm["backend"] = {"type": "sim", "setpoint_lead_ms": 40.0}
     # A command may arrive as late as its lead allows (the driver's default, 100 ms, refused strokes
     # that were still in time for their start).
     arm["max_command_delay_ms"] = 120.0
+    # The chair's sensors (the world's encoder, IMU and LiDAR samples) cross the same bus: the
+    # simulated board reads its encoders 100 ms in the past, between samples that have arrived, and
+    # the driver fuses every measurement at its stamp, 120 ms behind, predicting the rest. Its
+    # process stalls for 100-200 ms now and then: 250 ms without a status before the link is called
+    # lost (the board's own watchdog still stops the wheels after 200 ms without a command).
+    base = cfg.overrides.setdefault("base_driver", {})
+    base["fusion_lag_ms"] = 120.0
+    base["link"] = {"type": "sim", "rc_switch": "autonomous", "board_lag_ms": 100.0}
+    base["link_timeout_ms"] = 250.0
     return cfg
 
 

@@ -109,3 +109,28 @@ def test_a_wheel_speed_spike_without_the_imu_is_refused() -> None:
     ekf.wheels(t + 0.004, 9.0, 0.0, T)  # counts held through a gap, then all at once
     assert ekf.wheel_rejected == 1 and ekf.slip_events == 1
     assert ekf.x[3] == pytest.approx(0.5, abs=0.05)
+
+
+def test_extrapolation_follows_the_commands_sent_over_the_lag() -> None:
+    """A lagged filter carried forward by the planner's commands: exact for a chair that follows them."""
+    from esther_base_driver.localization import IV, IW, IX, IY, N, extrapolate
+
+    x = np.zeros(N)
+    x[IV] = 1.0
+    # accelerating at 1.3 m/s^2 until t=0.05, then braking at 1.4 m/s^2 (ticks of 4 ms)
+    refs = []
+    v = 1.0
+    for i in range(31):
+        t = i * 0.004
+        refs.append((t, v, 0.0))
+        v += (1.3 if t < 0.05 else -1.4) * 0.004
+    out = extrapolate(x, 0.0, 0.12, refs)
+    exact_x = sum(r[1] * 0.004 for r in refs[:30])
+    assert abs(out[IX] - exact_x) < 1e-9 and out[IY] == 0.0
+    assert abs(out[IV] - refs[30][1]) < 1e-12 and out[IW] == 0.0
+    # an offset between the filter and the plan (the chair 0.1 m/s behind it) is carried along
+    x[IV] = 0.9
+    out2 = extrapolate(x, 0.0, 0.12, refs)
+    assert abs(out2[IV] - (refs[30][1] - 0.1)) < 1e-12
+    # no commands covering the start: unchanged
+    assert (extrapolate(x, -1.0, 0.12, refs) == x).all()

@@ -56,3 +56,25 @@ def test_encoder_counts_carry_on_through_a_delivery_gap() -> None:
     assert od.count_now(0) == 200 + 3000 and od.count_now(1) == -100 - 1500
     od.read_t = 0.008 + 5.0  # a world stalled for seconds: held where the carry ends
     assert od.count_now(0) == 200 + 25000
+
+
+def test_a_board_behind_the_court_reads_between_samples_that_have_arrived() -> None:
+    """board_lag_ms: the read falls between two samples and is interpolated; the status frames carry
+    the court's microseconds (modulo 2^32) of the read."""
+    sched = VirtualScheduler()
+    bus = MemoryNetwork().bus("base_driver", sched, sched.clock)
+    link = SimMcuLink(SimMcuSettings(board_lag_ms=100.0), bus, sched, sched.clock, Keys("esther"))
+    link.connect()
+    assert link.odrive is not None
+    for i in range(60):  # 0.24 s of samples at 250 Hz, a wheel at 1000 counts/s... and speeding up
+        t = i * 0.004
+        link.odrive.encoder_sample(s.EncoderSample(stamp=t, left_counts=round(1000 * t + 5000 * t * t),
+                                                   right_counts=0))
+    link.odrive.read_t = 0.1022  # between the samples at 0.100 and 0.104
+    c = link.odrive.count_now(0)
+    assert abs(c - (1000 * 0.1022 + 5000 * 0.1022 ** 2)) <= 1.0
+    sched.run_until(0.3)
+    frames = link.poll()
+    ages_us = [(300_000 - f.t_us) & 0xFFFFFFFF for f in frames]  # its first loops were before 0
+    assert frames and 100_000 <= min(ages_us) <= 104_000 and max(ages_us) <= 400_000
+    link.close()

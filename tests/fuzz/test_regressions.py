@@ -33,9 +33,10 @@ def test_base_driver_refuses_imu_samples_no_sensor_can_give() -> None:
         h.run_for(0.0)
     assert node.imu_refused == 3
     assert node.ekf.t <= h.now and node.ekf.t >= t_filter
-    imu.put(s.ImuSample(stamp=h.now, gyro=(0.0, 0.0, 0.1), accel=(0.2, 0.0, 9.81)))  # a real one is fused
-    h.run_for(0.0)
-    assert node.imu_refused == 3 and node.ekf.t_imu == h.now
+    t_real = h.now
+    imu.put(s.ImuSample(stamp=t_real, gyro=(0.0, 0.0, 0.1), accel=(0.2, 0.0, 9.81)))  # a real one is fused
+    h.run_for(0.02)  # past the filter's fusion lag
+    assert node.imu_refused == 3 and node.ekf.t_imu >= t_real
     h.run_for(0.5)
     assert h.scheduler.errors == 0 and all(math.isfinite(v) for v in node.ekf.pose)
 

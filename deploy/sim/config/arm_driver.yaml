@@ -8,3 +8,4 @@ bus:
   robot: esther
 feedback_timeout_ms: 250.0
 max_command_delay_ms: 120.0
+rate_hz: 250.0

@@ -25,6 +25,10 @@ class LinkError(RuntimeError):
 class McuLink(ABC):
     """Wheel commands out, status frames (encoders, mode, faults) in. Not thread-safe: one node owns it."""
 
+    # True when the board's clock is the court's own (the simulated board): the host then takes its
+    # status stamps as they are instead of synchronising to the earliest arrival.
+    court_clock: bool = False
+
     def __init__(self) -> None:
         self.decoder = StatusDecoder()
         self.sent = 0

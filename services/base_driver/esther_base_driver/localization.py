@@ -23,8 +23,10 @@ Pure: every method takes the measurement's time; nothing reads a clock.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -257,12 +259,30 @@ class BaseEkf:
 
     # --- output
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(state, covariance of x, y, yaw) extrapolated to ``t`` without changing the filter."""
+        """(state, covariance of x, y, yaw) extrapolated to ``t`` without changing the filter.
+
+        The motion model's own prediction: the speed follows the last IMU acceleration (when the IMU
+        is live at the filter's time), the yaw rate is held, the path is the arc they make.
+        """
         x = self.x.copy()
         dt = max(0.0, t - self.t)
-        x[IX] += x[IV] * math.cos(x[IYAW]) * dt
-        x[IY] += x[IV] * math.sin(x[IYAW]) * dt
-        x[IYAW] = wrap(x[IYAW] + x[IW] * dt)
+        if dt > 0.0:
+            a = float(self.accel_in - x[IBA]) if self.t - self.t_imu <= self.p.imu_timeout_s else 0.0
+            v0, w, yaw0 = float(x[IV]), float(x[IW]), float(x[IYAW])
+            # A few sub-steps of the unicycle: exact enough for the 0-200 ms a lagged filter spans.
+            n = max(1, min(20, math.ceil(dt / 0.01)))
+            h = dt / n
+            px, py, yaw, v = float(x[IX]), float(x[IY]), yaw0, v0
+            for _ in range(n):
+                v1 = v + a * h
+                if v * v1 < 0.0:  # braking ends at a stop, not in reverse
+                    v1, a = 0.0, 0.0
+                vm, ym = 0.5 * (v + v1), yaw + 0.5 * w * h
+                px += vm * math.cos(ym) * h
+                py += vm * math.sin(ym) * h
+                v = v1
+                yaw += w * h
+            x[IX], x[IY], x[IYAW], x[IV] = px, py, wrap(yaw), v
         P3 = self.P[:3, :3].copy()
         P3 = 0.5 * (P3 + P3.T)
         return x, P3
@@ -270,6 +290,40 @@ class BaseEkf:
     @property
     def pose(self) -> tuple[float, float, float]:
         return float(self.x[IX]), float(self.x[IY]), float(self.x[IYAW])
+
+
+def extrapolate(x: np.ndarray, t0: float, t1: float, refs: Sequence[tuple[float, float, float]]) -> np.ndarray:
+    """The state ``x`` at ``t0`` carried to ``t1`` by the commands issued in between.
+
+    ``refs``: (time, forward speed, yaw rate) the planner asked of the chair, oldest first, each
+    holding until the next. The chair follows its commands (the driver's feed-forward cancels the
+    wheels' lag), so over a fusion lag its speed changes as they do: v(t) = v(t0) + ref(t) - ref(t0).
+    A lagged filter extrapolated at constant speed or acceleration is off by the acceleration times
+    the lag wherever the plan switches (0.3 m/s at a 120 ms lag when the chair starts braking).
+    """
+    x = x.copy()
+    if t1 <= t0 or not refs or refs[0][0] > t0:
+        return x  # no commands that cover the span: the caller extrapolates otherwise
+    i = bisect.bisect_right([r[0] for r in refs], t0) - 1
+    _, v_ref0, w_ref0 = refs[i]
+    dv, dw = float(x[IV]) - v_ref0, float(x[IW]) - w_ref0
+    px, py, yaw = float(x[IX]), float(x[IY]), float(x[IYAW])
+    t = t0
+    while t < t1:
+        t_next = refs[i + 1][0] if i + 1 < len(refs) else t1
+        t_next = min(max(t_next, t), t1)
+        h = t_next - t
+        v, w = refs[i][1] + dv, refs[i][2] + dw
+        if h > 0.0:
+            ym = yaw + 0.5 * w * h
+            px += v * math.cos(ym) * h
+            py += v * math.sin(ym) * h
+            yaw += w * h
+        t = t_next
+        i = min(i + 1, len(refs) - 1)
+    x[IX], x[IY], x[IYAW] = px, py, wrap(yaw)
+    x[IV], x[IW] = refs[i][1] + dv, refs[i][2] + dw
+    return x
 
 
 class WheelOdometry:

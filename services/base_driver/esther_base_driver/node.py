@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
+from collections import deque
 from pathlib import Path
-from typing import Annotated, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from esther_base_driver.link import LinkError, McuLink, SerialLinkSettings
-from esther_base_driver.localization import IV, IW, BaseEkf, EkfParams, WheelOdometry
+from esther_base_driver.localization import IV, IW, BaseEkf, EkfParams, WheelOdometry, extrapolate
 from esther_base_driver.map_loc import (
     Footprints,
     MapLocalizer,
@@ -90,6 +93,15 @@ class BaseDriverSettings(ServiceSettings):
     # wheels (up to one firmware loop, 4 ms, and one control tick, 4 ms) plus the filter's own lag.
     plan_lead_s: float = Field(default=0.01, ge=0.0, le=0.5)
     state_rate_hz: float = Field(default=100.0, ge=100.0, le=1000.0)
+    # The filter fuses the IMU, wheel and LiDAR measurements in the order of their stamps, this long
+    # after them, and predicts the pose from there to now for the planner and the state. Measurements
+    # that arrive later than this behind their stamp are fused at the filter's time (up to 50 ms) or
+    # dropped. On the chair a serial frame or a USB IMU packet is 1-5 ms late: 0 fuses what has
+    # arrived at each control tick, in stamp order. The simulated court's sensors cross the bus of a
+    # loaded machine 5-100 ms late (match.real_time sets 120 ms); fused on arrival they disagree
+    # (an IMU sample 80 ms old against a fresh wheel speed reads as a slip, and the speed estimate
+    # wanders off).
+    fusion_lag_ms: float = Field(default=0.0, ge=0.0, le=500.0)
     # A goal older than this (no update from the strategizer) stops the chair.
     goal_timeout_ms: float = Field(default=300.0, gt=0.0)
     # No status frame from the microcontroller for this long: the link is down, the chair stops.
@@ -171,6 +183,12 @@ class BaseDriverNode(Node):
         self.link: McuLink | None = None
         self.rejected_goals = 0
         self.imu_refused = 0  # samples out of the sensor's range or from the future
+        # Measurements waiting for their turn (fusion_lag_ms), in stamp order: (t, seq, kind, data).
+        self._pending: list[tuple[float, int, str, tuple[Any, ...]]] = []
+        self._pending_seq = itertools.count()
+        self.late_dropped = 0  # measurements that arrived too far behind the filter to be fused
+        # (time, v, omega) the planner asked for at each control tick: the prediction over the lag.
+        self._refs: deque[tuple[float, float, float]] = deque(maxlen=512)
         self.lidar_odom = None
         self.map_loc: MapLocalizer | None = None
         self._gated: list[tuple[float, float, float]] = []  # gated-out fixes minus the filter's pose
@@ -247,16 +265,48 @@ class BaseDriverNode(Node):
         self.goal = msg
         self.goal_rx = self.ctx.clock.now()
 
+    def _queue(self, t: float, kind: str, data: tuple[Any, ...]) -> None:
+        if t + 0.05 < self.ekf.t:
+            self.late_dropped += 1  # far older than the filter: a replayed or much delayed measurement
+            return
+        heapq.heappush(self._pending, (t, next(self._pending_seq), kind, data))
+
+    def _fuse(self, now: float) -> None:
+        """Fuse the measurements stamped up to ``now - fusion_lag_ms``, oldest first."""
+        horizon = now - self.st.fusion_lag_ms / 1e3
+        while self._pending and self._pending[0][0] <= horizon:
+            t, _, kind, data = heapq.heappop(self._pending)
+            t = max(t, self.ekf.t)  # a little late (within 50 ms): fused at the filter's time
+            if kind == "imu":
+                gyro_z, accel_x = data
+                self.ekf.imu(t, gyro_z, accel_x)
+            elif kind == "wheels":
+                v, omega = data
+                self.ekf.wheels(t, v, omega, CHAIR.track_m)
+            else:
+                pts, msg = data
+                self._scan_at(t, pts, msg)
+        self.ekf.predict(horizon)  # the covariance grows while nothing is measured
+
+    def _predicted(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """The filter's state carried from its time to ``now`` (by the commands sent since, if any)."""
+        x, P3 = self.ekf.state_at(now)
+        if self._refs and self._refs[0][0] <= self.ekf.t < now:
+            x = extrapolate(self.ekf.x, self.ekf.t, now, self._refs)
+        return x, P3
+
+    def _predicted_pose(self, now: float) -> tuple[float, float, float]:
+        x, _ = self._predicted(now)
+        return float(x[0]), float(x[1]), float(x[2])
+
     def on_imu(self, msg: s.ImuSample, key: str) -> None:
-        if msg.stamp + 0.05 < self.ekf.t:
-            return  # far older than the filter: a replayed or reordered sample
         st = self.st
         if ((msg.stamp - self.ctx.clock.now()) * 1e3 > st.imu_max_lead_ms
                 or max(abs(v) for v in msg.gyro) > st.imu_max_gyro_rps
                 or max(abs(v) for v in msg.accel) > st.imu_max_accel_mps2):
             self.imu_refused += 1
             return
-        self.ekf.imu(max(msg.stamp, self.ekf.t), msg.gyro[2], msg.accel[0])
+        self._queue(msg.stamp, "imu", (msg.gyro[2], msg.accel[0]))
 
     def on_scan(self, msg: s.LidarScan, key: str) -> None:
         try:
@@ -264,9 +314,19 @@ class BaseDriverNode(Node):
         except ValueError as exc:
             self.ctx.log.warning("lidar scan refused: %s", exc)
             return
+        now = self.ctx.clock.now()
+        t_end = msg.stamp + msg.duration_s
+        self.obstacles.update(pts, self._predicted_pose(max(t_end, self.ekf.t)))
+        if self.map_loc is not None and (now - t_end) * 1e3 > self.st.lidar.localization_max_age_ms:
+            self.map_loc.refused["stale"] += 1  # its deskew would extrapolate too far
+            return
+        if self.map_loc is not None or self.lidar_odom is not None:
+            self._queue(min(t_end, now), "scan", (pts, msg))
+
+    def _scan_at(self, t: float, pts: np.ndarray, msg: s.LidarScan) -> None:
+        """A revolution ending at ``t``, the filter's time: map fix and LiDAR odometry."""
         if self.map_loc is not None:
-            self._localize(pts, msg)
-        self.obstacles.update(pts, self.ekf.pose)
+            self._localize(t, pts, msg)
         if self.lidar_odom is None:
             return
         try:
@@ -278,15 +338,11 @@ class BaseDriverNode(Node):
         if delta is None:
             self.ekf.clone()
         else:
-            self.ekf.lidar_delta(max(self.ctx.clock.now(), self.ekf.t), delta.dx, delta.dy, delta.dyaw)
+            self.ekf.lidar_delta(t, delta.dx, delta.dy, delta.dyaw)
 
-    def _localize(self, pts: np.ndarray, msg: s.LidarScan) -> None:
+    def _localize(self, t: float, pts: np.ndarray, msg: s.LidarScan) -> None:
         """Register the scan to the map from the filter's pose at the scan's end; fuse the fix."""
         assert self.map_loc is not None
-        t = max(self.ctx.clock.now(), self.ekf.t)
-        if (t - msg.stamp - msg.duration_s) * 1e3 > self.st.lidar.localization_max_age_ms:
-            self.map_loc.refused["stale"] += 1
-            return
         self.ekf.predict(t)
         x = self.ekf.x
         try:
@@ -403,7 +459,16 @@ class BaseDriverNode(Node):
             now - self.status_rx) * 1e3 <= self.st.link_timeout_ms
 
     def _mcu_time(self, st_: McuStatus, now: float) -> float:
-        """Court time of a status frame: MCU clock (unwrapped) plus the smallest offset seen."""
+        """Court time of a status frame: MCU clock (unwrapped) plus the smallest offset seen.
+
+        A board on court time (the simulated one) sends the court's microseconds modulo 2^32: the
+        frame's age is then the difference to now in the same modulus (a frame is minutes old at most).
+        """
+        if self.link is not None and self.link.court_clock:
+            age_us = (round(now * 1e6) - st_.t_us) & 0xFFFFFFFF
+            if age_us >= 0x80000000:
+                age_us -= 0x100000000  # stamped ahead of the host's clock
+            return now - age_us * 1e-6
         last, wraps = self.mcu_unwrap
         if st_.t_us < last and last - st_.t_us > 0x80000000:
             wraps += 1
@@ -427,9 +492,9 @@ class BaseDriverNode(Node):
             self.status = st_
             self.status_rx = now
             speeds = self.odom.update(t, st_.left_counts, st_.right_counts)
-            if speeds is not None and t >= self.ekf.t - 0.02:
+            if speeds is not None:
                 vl, vr = speeds
-                self.ekf.wheels(max(t, self.ekf.t), 0.5 * (vl + vr), (vr - vl) / CHAIR.track_m, CHAIR.track_m)
+                self._queue(t, "wheels", (0.5 * (vl + vr), (vr - vl) / CHAIR.track_m))
 
     def _effective_mode(self, now: float) -> tuple[s.RobotMode, str, str]:
         if self.estop_latched:
@@ -480,7 +545,7 @@ class BaseDriverNode(Node):
     def control_tick(self) -> None:
         now = self.ctx.clock.now()
         self._poll(now)
-        self.ekf.predict(now)
+        self._fuse(now)
         self._check_localization(now)
         self._update_mode()
         dt = 1.0 / self.st.control_rate_hz
@@ -490,7 +555,7 @@ class BaseDriverNode(Node):
         else:
             # Plan from where the chair will be after the residual lag of the wheels (a
             # Smith-predictor-like lead; small once the feed-forward below cancels the ODrive's lag).
-            x, y, yaw = self.ekf.pose
+            x, y, yaw = self._predicted_pose(now)
             lead = self.st.plan_lead_s
             v_c, w_c = self.planner.state.v, self.planner.state.omega
             pose = (x + v_c * lead * math.cos(yaw), y + v_c * lead * math.sin(yaw), yaw + w_c * lead)
@@ -503,6 +568,7 @@ class BaseDriverNode(Node):
             prev = self.planner.wheels
             ref = self.planner.step(pose, goal, dt, travel_limit_m=limit)
             left, right = self._feedforward(prev, ref, dt)
+        self._refs.append((now, self.planner.state.v, self.planner.state.omega))
         self._send(left, right)
 
     def _check_localization(self, now: float, x: np.ndarray | None = None, P3: np.ndarray | None = None) -> bool:
@@ -533,7 +599,7 @@ class BaseDriverNode(Node):
     # --- outputs
     def publish_state(self) -> None:
         now = self.ctx.clock.now()
-        x, P3 = self.ekf.state_at(now)
+        x, P3 = self._predicted(now)
         faults: list[str] = []
         if self.status is not None:
             faults += fault_names(self.status.faults)

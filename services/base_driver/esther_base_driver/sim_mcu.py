@@ -74,6 +74,13 @@ class SimMcuSettings(BaseModel):
     # The firmware's defaults (esther_fw.Config) unless set here.
     watchdog_timeout_ms: int = Field(default=200, gt=0, le=5000)
     loop_rate_hz: float = Field(default=250.0, gt=0.0, le=2000.0)
+    # The simulated board runs this far behind the court clock. A real ODrive reads its encoder at
+    # once; the simulated one reads the world's samples, which cross the bus (5-100 ms on a loaded
+    # machine, in bursts). Behind by more than the bus's delay, every read falls between two samples
+    # that have arrived and is interpolated, and its status frame says when it was (court time): the
+    # host's filter fuses it at that time (its fusion_lag_ms must exceed this). 0: reads at the
+    # court's now, extrapolated from the last two samples (exact in the harness, whose bus is instant).
+    board_lag_ms: float = Field(default=0.0, ge=0.0, le=400.0)
 
 
 class SimRc:
@@ -110,7 +117,7 @@ class SimOdrive:
         self.setpoint = [0.0, 0.0]
         self.state = [1, 1]  # AXIS_STATE_IDLE until the firmware asks for closed loop
         self.counts = [0, 0]
-        self._samples: deque[tuple[float, int, int]] = deque(maxlen=2)
+        self._samples: deque[tuple[float, int, int]] = deque(maxlen=128)  # 0.5 s at 250 Hz
         self.read_t: float | None = None  # the firmware loop's time while it steps
         self._line = bytearray()
         self._replies: deque[bytes] = deque()
@@ -147,6 +154,10 @@ class SimOdrive:
             return  # a real ODrive ignores what it cannot parse
 
     def encoder_sample(self, msg: s.EncoderSample) -> None:
+        if self._samples and msg.stamp <= self._samples[-1][0]:
+            if msg.stamp == self._samples[-1][0]:
+                return  # the same sample twice
+            self._samples.clear()  # the world restarted (or the bus reordered): start over
         self._samples.append((msg.stamp, msg.left_counts, msg.right_counts))
         self.counts = [msg.left_counts, msg.right_counts]
 
@@ -161,10 +172,21 @@ class SimOdrive:
         """
         if len(self._samples) < 2:
             return self.counts[axis]
-        (t0, *c0), (t1, *c1) = self._samples
+        now = self.read_t if self.read_t is not None else self._clock.now()
+        samples = self._samples
+        if now < samples[-1][0]:  # a read between samples that have arrived: interpolated
+            i = len(samples) - 1
+            while i > 0 and samples[i - 1][0] > now:
+                i -= 1
+            if i == 0:
+                return int(samples[0][1 + axis])
+            (ta, *ca), (tb, *cb) = samples[i - 1], samples[i]
+            if tb <= ta:
+                return cb[axis]
+            return round(ca[axis] + (cb[axis] - ca[axis]) * (now - ta) / (tb - ta))
+        (t0, *c0), (t1, *c1) = samples[-2], samples[-1]
         if t1 <= t0:
             return self.counts[axis]
-        now = self.read_t if self.read_t is not None else self._clock.now()
         dt = min(max(0.0, now - t1), MAX_CARRY_S)
         return round(c1[axis] + (c1[axis] - c0[axis]) * dt / (t1 - t0))
 
@@ -177,6 +199,8 @@ class SimOdrive:
 
 class SimMcuLink(McuLink):
     """The microcontroller link of the simulated court."""
+
+    court_clock = True  # the board's loop is stamped in court time (see SimMcuSettings.board_lag_ms)
 
     def __init__(self, settings: SimMcuSettings, bus: Bus, scheduler: Scheduler, clock: Clock, keys: Keys) -> None:
         super().__init__()
@@ -211,7 +235,8 @@ class SimMcuLink(McuLink):
         period_us = round(1e6 / self.settings.loop_rate_hz)
         cfg = fw.Config(watchdog_timeout_ms=self.settings.watchdog_timeout_ms, loop_period_us=period_us)
         self.firmware = fw.Firmware(host, self.odrive, self.rc, cfg)
-        self._sub = self._bus.subscribe(self._keys.sim_chair_encoders, self._on_encoders, latest_only=True)
+        # Every sample, not the latest only: the reads interpolate between them (board_lag_ms).
+        self._sub = self._bus.subscribe(self._keys.sim_chair_encoders, self._on_encoders)
         self._next_t = None
         self._timer = self._scheduler.call_every(1.0 / self.settings.loop_rate_hz, self._step)
 
@@ -219,8 +244,11 @@ class SimMcuLink(McuLink):
         if self.odrive is not None:
             self.odrive.encoder_sample(msg)
 
+    def _board_now(self) -> float:
+        return self._clock.now() - self.settings.board_lag_ms / 1e3
+
     def _step(self) -> None:
-        self._catch_up(self._clock.now(), current=True)
+        self._catch_up(self._board_now(), current=True)
 
     def _catch_up(self, now: float, current: bool = False) -> None:
         """Run the firmware's loop at every period up to ``now``, each at its own time.
@@ -267,7 +295,7 @@ class SimMcuLink(McuLink):
         self._to_mcu.extend(data)
 
     def _read(self) -> bytes:
-        self._catch_up(self._clock.now())
+        self._catch_up(self._board_now())
         data = bytes(self._to_host)
         self._to_host.clear()
         return data

@@ -23,6 +23,8 @@ class WorldSettings(ServiceSettings):
     first_launch_s: float = Field(default=5.0, ge=0.0, description="time for every service to come up")
     gap_s: float = Field(default=4.0, ge=0.5, description="from an outcome to the next launch")
     truth_rate_hz: float = Field(default=250.0, gt=0.0, le=2000.0, description="rigs interpolate the ball from it")
+    # The WAM's controller runs at 500 Hz; the real-time match on two cores halves it (match.real_time).
+    arm_feedback_rate_hz: float = Field(default=500.0, gt=0.0, le=2000.0)
     with_lidar: bool = Field(default=True, description="LiDAR scans cost ~ms each; off for fast benchmarks")
     # Detections from a noise model instead of camera rigs rendering images: none, stereo (the rigs'
     # own anisotropic model) or original (ESTHER's documented quadratic model).
@@ -48,7 +50,8 @@ class WorldNode(Node):
         model = (ModelRigsConfig(noise=st.model_detections, layout=st.rig_layout, resolution=st.model_resolution)
                  if st.model_detections != "none" else None)
         cfg = WorldConfig(trials=st.trials, first_launch_s=st.first_launch_s, gap_s=st.gap_s,
-                          truth_rate_hz=st.truth_rate_hz, with_lidar=st.with_lidar, model_rigs=model,
+                          truth_rate_hz=st.truth_rate_hz, arm_feedback_rate_hz=st.arm_feedback_rate_hz,
+                          with_lidar=st.with_lidar, model_rigs=model,
                           wait_for_autonomous=st.wait_for_autonomous, launch_seed=st.launch_seed,
                           first_trial=st.first_trial)
         self.world = World(scenario, self.ctx.rng, cfg, t0=self.ctx.clock.now())
