@@ -208,3 +208,21 @@ def test_goals_at_100_hz_through_the_whole_chain_respect_the_limits() -> None:
     assert not violations(refs, lim, 1.0 / r.node.st.control_rate_hz)
     assert max(abs(row[4]) for row in r.world.trace) <= lim.speed_mps + 1e-6
     assert r.node.link is not None and r.node.link.counters.rejected() == 0
+
+
+def test_a_host_stall_is_not_a_lost_link() -> None:
+    """The link is judged at the control loop's last read: a host descheduled for 300 ms (between
+    its read and its mode update, or before its next read) has not lost the board; a board silent
+    for 300 ms at a read has been lost, and so has a link no loop has read for a second."""
+    r = Rig()
+    r.h.run_for(0.2)
+    assert r.request(s.RobotMode.AUTONOMOUS).accepted
+    n = r.node
+    t = n.last_poll
+    assert t > 0 and n._link_alive(t + 0.3)  # stalled after a read that found the board
+    n.status_rx = t - 0.3
+    assert not n._link_alive(t)  # read, and the board had been silent for 300 ms
+    n.status_rx = t
+    assert not n._link_alive(t + 1.5)  # nobody has read the link for 1.5 s
+    r.h.run_for(0.1)
+    assert n.mode == s.RobotMode.AUTONOMOUS

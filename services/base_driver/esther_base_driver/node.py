@@ -176,6 +176,7 @@ class BaseDriverNode(Node):
         self.mode_reason = ""
         self.status: McuStatus | None = None
         self.status_rx = -math.inf
+        self.last_poll = -math.inf  # when the control loop last read the link
         self.mcu_offset: float | None = None  # court time - MCU time, s
         self.mcu_unwrap = (0, 0)  # (last raw t_us, wraps)
         self.seq = 0
@@ -455,8 +456,16 @@ class BaseDriverNode(Node):
 
     # --- the loop
     def _link_alive(self, now: float) -> bool:
-        return self.link is not None and self.status is not None and (
-            now - self.status_rx) * 1e3 <= self.st.link_timeout_ms
+        """A status within ``link_timeout_ms`` of the last read of the link.
+
+        Judged at the read, not at ``now``: a host process descheduled for a while (two busy cores)
+        finds the frames the board sent meanwhile at its next read, and must not call the link lost
+        for its own stall (the board's watchdog covers a host that stops commanding). A control loop
+        that has not read the link for a second has stopped: the link counts as down.
+        """
+        if self.link is None or self.status is None or now - self.last_poll > max(1.0, self.st.link_timeout_ms / 1e3):
+            return False
+        return (self.last_poll - self.status_rx) * 1e3 <= self.st.link_timeout_ms
 
     def _mcu_time(self, st_: McuStatus, now: float) -> float:
         """Court time of a status frame: MCU clock (unwrapped) plus the smallest offset seen.
@@ -482,6 +491,7 @@ class BaseDriverNode(Node):
     def _poll(self, now: float) -> None:
         if self.link is None:
             return
+        self.last_poll = now
         try:
             statuses = self.link.poll()
         except LinkError as exc:
@@ -510,8 +520,8 @@ class BaseDriverNode(Node):
             return s.RobotMode.AUTONOMOUS, "operator", ""
         return s.RobotMode.IDLE, "rc" if st_.mode == McuMode.IDLE else "operator", ""
 
-    def _update_mode(self, source: str | None = None, reason: str | None = None) -> None:
-        now = self.ctx.clock.now()
+    def _update_mode(self, source: str | None = None, reason: str | None = None, now: float | None = None) -> None:
+        now = self.ctx.clock.now() if now is None else now
         mode, src, why = self._effective_mode(now)
         if self.mode == s.RobotMode.AUTONOMOUS and mode != s.RobotMode.AUTONOMOUS:
             self.requested = s.RobotMode.IDLE  # leaving autonomy needs a new explicit request
@@ -547,7 +557,7 @@ class BaseDriverNode(Node):
         self._poll(now)
         self._fuse(now)
         self._check_localization(now)
-        self._update_mode()
+        self._update_mode(now=now)
         dt = 1.0 / self.st.control_rate_hz
         if self.mode != s.RobotMode.AUTONOMOUS:
             left, right = self.planner.stop_now()
