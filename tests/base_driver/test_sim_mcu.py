@@ -78,3 +78,17 @@ def test_a_board_behind_the_court_reads_between_samples_that_have_arrived() -> N
     ages_us = [(300_000 - f.t_us) & 0xFFFFFFFF for f in frames]  # its first loops were before 0
     assert frames and 100_000 <= min(ages_us) <= 104_000 and max(ages_us) <= 400_000
     link.close()
+
+
+def test_the_simulated_odrive_passes_changes_at_once_and_repeats_only_every_100_ms() -> None:
+    sched = VirtualScheduler()
+    sent: list[s.ChairMotorCommand] = []
+    od = SimOdrive(sent.append, sched.clock)
+    od.write(b"w axis0.requested_state 8\nw axis1.requested_state 8\n")
+    for i in range(50):  # 200 ms of the firmware's loop: the same setpoints, then a change
+        sched.clock.set(i * 0.004)
+        v = 1.0 if i < 40 else 2.0
+        od.write(b"v 0 %.4f\nv 1 %.4f\n" % (v, v))
+    stamps = [round(m.stamp, 3) for m in sent]
+    assert stamps == [0.0, 0.1, 0.16]  # the first, the repeat at 100 ms, the change at once
+    assert sent[-1].left_turns_s == 2.0

@@ -270,7 +270,7 @@ class BaseEkf:
             a = float(self.accel_in - x[IBA]) if self.t - self.t_imu <= self.p.imu_timeout_s else 0.0
             v0, w, yaw0 = float(x[IV]), float(x[IW]), float(x[IYAW])
             # A few sub-steps of the unicycle: exact enough for the 0-200 ms a lagged filter spans.
-            n = max(1, min(20, math.ceil(dt / 0.01)))
+            n = 20 if not dt < 0.2 else max(1, math.ceil(dt / 0.01))
             h = dt / n
             px, py, yaw, v = float(x[IX]), float(x[IY]), yaw0, v0
             for _ in range(n):

@@ -93,6 +93,9 @@ class BaseDriverSettings(ServiceSettings):
     # wheels (up to one firmware loop, 4 ms, and one control tick, 4 ms) plus the filter's own lag.
     plan_lead_s: float = Field(default=0.01, ge=0.0, le=0.5)
     state_rate_hz: float = Field(default=100.0, ge=100.0, le=1000.0)
+    # The wheel commands sent are echoed on base_command when they change and at least this often
+    # (a chair at rest sends the same zeros 250 times a second; each echo is a bus message).
+    command_echo_period_ms: float = Field(default=100.0, ge=0.0)
     # The filter fuses the IMU, wheel and LiDAR measurements in the order of their stamps, this long
     # after them, and predicts the pose from there to now for the planner and the state. Measurements
     # that arrive later than this behind their stamp are fused at the filter's time (up to 50 ms) or
@@ -177,6 +180,7 @@ class BaseDriverNode(Node):
         self.status: McuStatus | None = None
         self.status_rx = -math.inf
         self.last_poll = -math.inf  # when the control loop last read the link
+        self._echoed: tuple[float, float, float] | None = None  # last base_command echo (time, left, right)
         self.mcu_offset: float | None = None  # court time - MCU time, s
         self.mcu_unwrap = (0, 0)  # (last raw t_us, wraps)
         self.seq = 0
@@ -317,6 +321,9 @@ class BaseDriverNode(Node):
             return
         now = self.ctx.clock.now()
         t_end = msg.stamp + msg.duration_s
+        if not (now - 10.0 <= t_end <= now + self.st.imu_max_lead_ms / 1e3):
+            self.ctx.log.warning("lidar scan refused: it ends %.3f s from now", t_end - now)
+            return
         self.obstacles.update(pts, self._predicted_pose(max(t_end, self.ekf.t)))
         if self.map_loc is not None and (now - t_end) * 1e3 > self.st.lidar.localization_max_age_ms:
             self.map_loc.refused["stale"] += 1  # its deskew would extrapolate too far
@@ -542,7 +549,11 @@ class BaseDriverNode(Node):
                 self.link.send(cmd)
             except LinkError as exc:
                 self._link_failed(exc)
-        self.pub_cmd.put(s.BaseCommand(stamp=now, seq=self.seq, left=cmd.left_rad_s, right=cmd.right_rad_s))
+        last = self._echoed
+        if (last is None or (last[1], last[2]) != (cmd.left_rad_s, cmd.right_rad_s)
+                or (now - last[0]) * 1e3 >= self.st.command_echo_period_ms):
+            self._echoed = (now, cmd.left_rad_s, cmd.right_rad_s)
+            self.pub_cmd.put(s.BaseCommand(stamp=now, seq=self.seq, left=cmd.left_rad_s, right=cmd.right_rad_s))
 
     def _goal_now(self, now: float) -> Goal | None:
         g = self.goal

@@ -39,6 +39,10 @@ ESTOP_US = {False: 1000, True: 2000}
 MAX_CARRY_S = 1.0
 # The simulated board runs the loops it missed while the host process stalled, up to this long.
 MAX_CATCH_UP_S = 0.5
+# The simulated ODrive passes a setpoint pair to the world's chair when it changes, and an unchanged
+# one this often (the plant's own ODrive watchdog zeroes the motors after 1 s without one): a chair
+# at rest or cruising does not cost a bus message every 4 ms.
+RESEND_S = 0.1
 
 
 def load_firmware(path: Path = FIRMWARE_FILE) -> ModuleType:
@@ -122,6 +126,8 @@ class SimOdrive:
         self._line = bytearray()
         self._replies: deque[bytes] = deque()
         self.lines = 0
+        self._sent: tuple[float, float, float] | None = None  # (time, left, right) last published
+        self.published = 0
 
     def write(self, data: bytes) -> None:
         for b in data:
@@ -190,11 +196,17 @@ class SimOdrive:
         dt = min(max(0.0, now - t1), MAX_CARRY_S)
         return round(c1[axis] + (c1[axis] - c0[axis]) * dt / (t1 - t0))
 
-    def _emit(self) -> None:
+    def _emit(self, force: bool = False) -> None:
         # An axis in AXIS_STATE_IDLE is de-energized: the simulated chair gets no drive from it.
         left = self.setpoint[0] if self.state[0] == 8 else 0.0
         right = self.setpoint[1] if self.state[1] == 8 else 0.0
-        self._publish(s.ChairMotorCommand(stamp=self._clock.now(), left_turns_s=left, right_turns_s=right))
+        now = self._clock.now()
+        last = self._sent
+        if not force and last is not None and (last[1], last[2]) == (left, right) and now - last[0] < RESEND_S:
+            return
+        self._sent = (now, left, right)
+        self.published += 1
+        self._publish(s.ChairMotorCommand(stamp=now, left_turns_s=left, right_turns_s=right))
 
 
 class SimMcuLink(McuLink):
@@ -286,7 +298,7 @@ class SimMcuLink(McuLink):
             self._sub = None
         if self.odrive is not None:  # power off: the ODrive stops the motors
             self.odrive.setpoint = [0.0, 0.0]
-            self.odrive._emit()
+            self.odrive._emit(force=True)
         self.firmware = None
 
     def _write(self, data: bytes) -> None:
