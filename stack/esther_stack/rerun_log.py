@@ -16,6 +16,7 @@ from esther_shared.geometry import rot_z
 
 ORANGE = (255, 140, 0)
 _T = "court_time"
+TRUTH_PERIOD_S = 0.02  # the truth's frames in the recording (50 Hz)
 
 
 def court_lines() -> list[list[tuple[float, float, float]]]:
@@ -48,6 +49,9 @@ class MatchRecording:
         for rig in rigs:
             self._rig(rig)
         self._last_pred = -math.inf
+        self._last_truth = -math.inf
+        self._last_in_play: bool | None = None
+        self._body_logged = False
 
     def _rig(self, rig: object) -> None:
         """A simulated rig (esther_sim.render.SimRig): its pose and a pinhole view cone."""
@@ -63,6 +67,11 @@ class MatchRecording:
                      static=True)
 
     def truth(self, m: s.SimTruth) -> None:
+        # The world's truth comes at 250 Hz; 50 Hz shows a swing in ten frames, and logging every
+        # sample cost the observer of esther sim a third of a core on a machine the match saturates.
+        if m.stamp - self._last_truth < TRUTH_PERIOD_S - 1e-6 and m.ball_in_play == self._last_in_play:
+            return
+        self._last_truth, self._last_in_play = m.stamp, m.ball_in_play
         self.rec.set_time(_T, duration=m.stamp)
         if m.ball_in_play:
             self.rec.log("world/ball/truth", rr.Points3D([m.ball_position], radii=court.BALL_RADIUS_M, colors=ORANGE))
@@ -70,8 +79,10 @@ class MatchRecording:
             self.rec.log("world/ball/truth", rr.Clear(recursive=False))
         R = rot_z(m.base_yaw)
         self.rec.log("world/chair", rr.Transform3D(translation=(m.base_x, m.base_y, 0.0), mat3x3=R))
-        self.rec.log("world/chair/body", rr.Boxes3D(centers=[(0.0, 0.0, 0.45)], half_sizes=[(0.5, 0.35, 0.45)],
-                                                    colors=(90, 90, 200)), static=True)
+        if not self._body_logged:
+            self._body_logged = True
+            self.rec.log("world/chair/body", rr.Boxes3D(centers=[(0.0, 0.0, 0.45)], half_sizes=[(0.5, 0.35, 0.45)],
+                                                        colors=(90, 90, 200)), static=True)
         chain = [wam.MOUNT.apply(T[:3, 3]) for T in wam.frames(m.arm_q)]
         chain.insert(0, wam.MOUNT.t)
         self.rec.log("world/chair/arm", rr.LineStrips3D([np.asarray(chain)], colors=(180, 180, 180), radii=0.03))
