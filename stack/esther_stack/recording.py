@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import queue
+import struct
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -78,11 +79,18 @@ class McapRecorder:
             publish_ns = ns
             try:
                 stamp = json.loads(item.payload).get("stamp")
-                if isinstance(stamp, (int, float)):
+                # MCAP times are unsigned 64-bit nanoseconds: a stamp before 1970 or past 2262 (valid
+                # per schema) keeps the log time as its publish time instead of killing this thread.
+                if isinstance(stamp, (int, float)) and 0.0 <= stamp < 9.2e9:
                     publish_ns = int(stamp * 1e9)
             except (ValueError, AttributeError):
                 pass
-            self._w.add_message(self._channel(item.key), log_time=ns, data=item.payload, publish_time=publish_ns)
+            try:
+                self._w.add_message(self._channel(item.key), log_time=ns, data=item.payload,
+                                    publish_time=publish_ns)
+            except (ValueError, OverflowError, struct.error):
+                self.dropped += 1
+                continue
             self.count += 1
 
     def close(self) -> None:

@@ -48,10 +48,20 @@ def record(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    sub = bus.subscribe_raw(f"{keys.root}/**", lambda key, payload: rec.put(key, payload, time.time()))
+    first = threading.Event()
+
+    def on_message(key: str, payload: bytes) -> None:
+        rec.put(key, payload, time.time())
+        first.set()
+
+    sub = bus.subscribe_raw(f"{keys.root}/**", on_message)
+    typer.echo(f"recording {keys.root}/** to {out}", err=True)
     t_end = time.monotonic() + duration_s if duration_s > 0 else float("inf")
+    told = False
     while not stop.wait(0.2) and time.monotonic() < t_end:
-        pass
+        if first.is_set() and not told:
+            told = True
+            typer.echo("recording: messages arriving", err=True)  # a silent bus is the usual mistake
     sub.close()
     bus.close()
     sched.stop()
