@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from esther_stack.supervisor import Supervisor
+from esther_stack.supervisor import Supervisor, renice
 
 
 def _gone(pid: int) -> bool:
@@ -45,6 +45,23 @@ def test_death_is_reported_and_all_stop(tmp_path: Path) -> None:
                     and Path(f"/proc/{p}/stat").read_text().split()[4] == str(b.proc.pid)]  # same pgid
     assert len(children) >= 2  # the stubborn process and its own child
     assert a.proc is not None and b.proc is not None and c.proc is not None
-    for pid in (a.proc.pid, b.proc.pid, *children):
-        assert _gone(pid), pid
+    # Killed, they are gone once the kernel has run their exit: at once on an idle machine, a few
+    # hundred ms on a loaded one (a fresh-clone CI run found the stubborn child still there).
+    t_end = time.monotonic() + 5.0
+    pids = [a.proc.pid, b.proc.pid, *children]
+    while time.monotonic() < t_end and not all(_gone(pid) for pid in pids):
+        time.sleep(0.05)
+    assert [pid for pid in pids if not _gone(pid)] == []
     assert sup.deaths() == []  # stopping is not a death
+
+
+def test_a_service_started_niced_runs_at_lower_priority(tmp_path: Path) -> None:
+    sup = Supervisor(tmp_path, grace_s=2.0)
+    with sup.running():
+        m = sup.start("plain", [sys.executable, "-c", "import time; time.sleep(30)"])
+        assert m.proc is not None
+        assert renice(m.proc.pid, 7)
+        assert os.getpriority(os.PRIO_PROCESS, m.proc.pid) == 7
+        autogroup = Path(f"/proc/{m.proc.pid}/autogroup")
+        if autogroup.exists():
+            assert autogroup.read_text().split()[-1] == "7"
