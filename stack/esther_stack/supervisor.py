@@ -22,6 +22,25 @@ from typing import IO
 import yaml
 
 
+def renice(pid: int, nice: int) -> bool:
+    """Lower a process's priority by ``nice``; True if the kernel took it.
+
+    Each service runs in its own session, and with the kernel's autogroup scheduling (the default on
+    desktop and server distributions) a session's processes share one scheduling group: an ordinary
+    nice value only weighs threads within their own group, the group's own nice
+    (/proc/PID/autogroup) weighs it against the others. Both are set; either may be refused (no
+    autogroup, a container's read-only /proc) without harm.
+    """
+    took = False
+    with contextlib.suppress(OSError):
+        Path(f"/proc/{pid}/autogroup").write_text(f"{nice}\n")
+        took = True
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, pid, nice)
+        took = True
+    return took
+
+
 @dataclass
 class Managed:
     name: str
@@ -46,6 +65,8 @@ class Supervisor:
     grace_s: float = 5.0
     env: dict[str, str] = field(default_factory=dict)
     procs: list[Managed] = field(default_factory=list)
+    # A nice value per service (start_service): lower priority for the processes that can wait.
+    nice: dict[str, int] = field(default_factory=dict)
 
     def start_service(self, name: str, service: str, settings: dict[str, object]) -> Managed:
         """Run ``esther service SERVICE`` with ``settings`` written to a file beside the logs."""
@@ -53,7 +74,10 @@ class Supervisor:
         cfg = self.log_dir / f"{name}.yaml"
         cfg.write_text(yaml.safe_dump(settings, sort_keys=True))
         argv = [sys.executable, "-m", "esther_stack", "service", service, "--config", str(cfg)]
-        return self.start(name, argv)
+        m = self.start(name, argv)
+        if self.nice.get(service) and m.proc is not None:
+            renice(m.proc.pid, self.nice[service])
+        return m
 
     def start(self, name: str, argv: Sequence[str]) -> Managed:
         self.log_dir.mkdir(parents=True, exist_ok=True)

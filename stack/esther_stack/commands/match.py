@@ -26,6 +26,9 @@ from esther_stack.match import (
     service_plan,
 )
 
+# Nice value of the camera rigs in esther sim (see where the Supervisor is made).
+RIG_NICE = {"camera_rig": 5}
+
 PAPER = {  # Table I (REFERENCE.md): hit / success
     "court-8m": (0.73, 0.66), "court-12m": (0.60, 0.53), "lab-launcher": (0.93, 0.80), "lab-human": (0.40, 0.33),
 }
@@ -140,7 +143,10 @@ def sim(  # noqa: PLR0917 - typer options
                 fn(m)
         return run
 
-    sup = Supervisor(folder / "logs")
+    # The rigs render and detect a third of the machine's CPU: on two cores they yield to the world,
+    # the fusion, the strategizer and the drivers (their frames come a little late or are skipped,
+    # rather than the control loops stalling for hundreds of ms). On a court each rig has its Jetson.
+    sup = Supervisor(folder / "logs", nice=dict(RIG_NICE))
     died: list[str] = []
     mode_now: list[s.ModeState | None] = [None]
     requests = [0]
