@@ -3,9 +3,10 @@
 The firmware (esther_base_driver/firmware/esther_fw.py, package data) is loaded from its file and
 stepped on the node's scheduler at its loop rate. Its three ports are simulated:
 - host port: byte queues to and from this link (the same frames as over the serial cable);
-- ODrive port: a simulated ODrive that parses the firmware's ASCII lines, publishes each pair of
-  velocity setpoints as ``ChairMotorCommand`` on ``sim_chair_motor`` for the world's chair and
-  answers encoder reads from the latest ``EncoderSample`` on ``sim_chair_encoders``;
+- ODrive port: a simulated ODrive that parses the firmware's ASCII lines, publishes velocity
+  setpoint pairs as ``ChairMotorCommand`` on ``sim_chair_motor`` for the world's chair (on change
+  and every ``RESEND_S``) and answers encoder reads from the ``EncoderSample`` stream on
+  ``sim_chair_encoders`` (interpolated at the read's time, or carried past the last sample);
 - RC receiver: pulse widths from the settings (switch position, E-stop, sticks), changeable at run time.
 """
 
