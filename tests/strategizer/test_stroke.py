@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from esther_shared import wam
@@ -63,6 +63,8 @@ def stoppable(q0: tuple[float, ...], v0: tuple[float, ...], fraction: float) -> 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(z=heights, y=st.floats(-3.0, 3.0), v=ball_v, aim=aims, q0=arm_q, v0=arm_v, lead=st.floats(2.5, 4.0))
+@example(z=1.0, y=0.0, v=(-4.0, 0.0, 0.0), aim=(14.0, 0.0), q0=(0.0,) * 7,  # an arm all but at rest:
+         v0=(8.1e-09, 0.0, 0.0, 8.1e-09, 0.0, 0.0, 0.0), lead=3.0)  # its brake was discontinuous
 def test_every_generated_trajectory_stays_inside_every_joint_limit(*, z, y, v, aim, q0, v0, lead) -> None:
     assume(stoppable(q0, v0, IC.shape.prep_accel_fraction))
     ic = InterceptConfig(aim_point=(aim[0], aim[1], 0.0), shape=IC.shape)

@@ -313,7 +313,9 @@ def brake_knots(q_now: F64, v_now: F64, fraction: float = 1.0) -> wam.Knots:
     for j in range(7):
         a = fraction * A_MAX[j]
         d = abs(float(v_now[j])) / a
-        segs = ((d, -math.copysign(a, float(v_now[j]))),) if d > 1e-12 else ()
+        # A joint that stops within a microsecond is at rest: a nanosecond's braking segment was
+        # stretched to the knots' 1 ms minimum and broke their continuity (found by hypothesis).
+        segs = ((d, -math.copysign(a, float(v_now[j]))),) if d > 1e-6 else ()
         profiles.append(Profile(0.0, float(q_now[j]), float(v_now[j]), segs))
     return _assemble(profiles)
 
