@@ -53,7 +53,10 @@ class ZenohBus(Bus):
         return pub.put
 
     def publish_raw(self, key: str, payload: bytes) -> None:
-        self.session.put(key, bytes(payload))
+        # Blocking, not dropping, when the transport's queue is full: raw sends are replays (esther
+        # play) and injected faults whose every payload must reach the receiver to be counted (a
+        # burst of 500 into a loaded machine lost 6 at zenoh's default, drop).
+        self.session.put(key, bytes(payload), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _declare_subscriber(self, key_expr: str, on_payload: Callable[[str, bytes], None]) -> Subscription:
         def cb(sample: zenoh.Sample) -> None:
