@@ -149,3 +149,31 @@ def test_the_racket_reaches_the_contact_point_on_time_in_the_arm_plant(z, y, v, 
     dist, t_at = best
     assert dist <= 0.01
     assert abs(t_at - c.t_contact) <= 0.005
+
+
+@pytest.mark.parametrize("t0", [0.0, 1.8e9])
+def test_a_corrected_swing_ends_at_rest_on_the_court_clock(t0: float) -> None:
+    """Court time is seconds since 1970 (1.8e9, resolved to 2.4e-7 s): knots assembled at that
+    magnitude ended corrected swings at ~2e-6 rad/s, which the arm driver refuses ("does not end at
+    rest"); the harness's clock starts at 0 and never saw it."""
+    import random
+
+    from esther_strategizer.stroke import retarget_joint
+
+    rng = random.Random(1)
+    done = 0
+    for _ in range(60):
+        start = t0 + rng.uniform(0.0, 100.0)
+        c = plan_contact(np.array([0.0, rng.uniform(-0.3, 0.3), rng.uniform(1.2, 1.5)]), np.array([-8.0, 0.0, -1.0]),
+                         start + 1.5, 0.0, IC)
+        k, _, _, why = stroke_knots(np.array(CORE.ready_q), np.zeros(7), start, c.q_contact, c.t_contact,
+                                    shape=IC.shape)
+        assert c.ok and not why
+        t = start + rng.uniform(0.3, c.t_contact - start - 0.05)
+        new = retarget_joint(k, start, t, SHOULDER_PITCH, q_c=c.q_contact[SHOULDER_PITCH] + rng.uniform(-0.05, 0.05),
+                             t_c=c.t_contact, shape=IC.shape)
+        if new is None:
+            continue
+        done += 1
+        assert not new.qd[-1].any() and wam.check_knots(new) == ""
+    assert done >= 30

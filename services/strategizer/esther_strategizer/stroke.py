@@ -339,7 +339,11 @@ def _assemble(profiles: list[Profile]) -> wam.Knots:
     for j, p in enumerate(profiles):
         for k, (d, a) in enumerate(p.segments):
             D[j, k], Acc[j, k] = d, a
-    tb = np.array([p.t0 for p in profiles])[:, None] + np.concatenate([np.zeros((n_j, 1)), np.cumsum(D, 1)], 1)
+    # Breakpoints relative to the earliest start: court times near 1.8e9 s resolve to 2.4e-7 s, and
+    # knots computed at that magnitude ended corrected swings at ~2e-6 rad/s instead of at rest
+    # (refused by the arm driver in the real-time match; the harness's clock starts at 0).
+    t_ref = min(p.t0 for p in profiles)
+    tb = np.array([p.t0 - t_ref for p in profiles])[:, None] + np.concatenate([np.zeros((n_j, 1)), np.cumsum(D, 1)], 1)
     qb, vb = np.zeros((n_j, m + 1)), np.zeros((n_j, m + 1))
     qb[:, 0] = [p.q0 for p in profiles]
     vb[:, 0] = [p.v0 for p in profiles]
