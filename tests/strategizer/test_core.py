@@ -245,27 +245,3 @@ def test_a_low_prediction_within_its_uncertainty_is_planned_at_the_minimum_heigh
     refused = core().on_prediction(sure, 1.0)
     assert refused.plan is not None and refused.plan.status == s.PlanStatus.REFUSED
     assert "below the minimum" in refused.plan.reason
-
-
-def test_a_refused_plan_drops_the_replans_built_on_it_once() -> None:
-    """Plans 1, 2, 3 sent in a row, each on its predecessor's path; the driver refuses 1 (stale):
-    2 and 3 start where the arm will not be, so the next plan starts from the driver's state; the
-    refusals of 2 and 3 that follow are not news for plan 4."""
-    c = core()
-    ids = []
-    for i, y in enumerate((-1.10, -1.13, -1.16)):
-        out = c.on_prediction(pred(1.0 + 0.01 * i, y=y), 1.0 + 0.01 * i)
-        assert out.plan is not None
-        ids.append(out.plan.plan_id)
-    q = tuple(c.ready_q)
-
-    def refuse(pid: int) -> list[str]:
-        out = c.on_arm_state(s.ArmState(stamp=1.05, q=q, qd=(0.0,) * 7, status=s.ArmStatus.REFUSED, plan_id=pid,
-                                        reason="stale command"))
-        return [m for m, _ in out.events]
-
-    assert refuse(ids[0]) == ["arm dropped our trajectory"] and c.active is None
-    again = c.on_prediction(pred(1.06, y=-1.19), 1.06)
-    assert again.plan is not None and again.plan.reason == "first plan"  # from the driver's own state
-    assert refuse(ids[1]) == [] and refuse(ids[2]) == []
-    assert c.active is not None and c.active.plan_id == again.plan.plan_id

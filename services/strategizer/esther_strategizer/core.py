@@ -150,7 +150,6 @@ class StrategizerCore:
         self.last_sent_plan: s.StrokePlan | None = None
         self.last_goal: s.BaseGoal | None = None
         self.plan_counter = 0
-        self.refusals_handled = 0  # plans up to this id are known gone (see on_arm_state)
         self.plane_x: float | None = None
         self.lead_s = lead_time(self.shape)
         # The nominal stroke: a court-8m ball at the nominal height on the nominal forehand, aimed.
@@ -190,16 +189,9 @@ class StrategizerCore:
         a = self.active
         # Our trajectory is gone if the driver refused it, or if it holds or faulted whatever it ran
         # (its plan id is then the one it stopped, not ours): plan again from where it says it is.
-        # A refusal of an earlier plan dooms ours too: each plan starts on its predecessor's path,
-        # which the driver is not on (a stale plan refused, then every replan built on it refused
-        # for starting "0.18 rad from where the arm will be", in the real-time match). Once acted
-        # on, the refusals of the plans it covers are not news.
-        refused = (msg.status == s.ArmStatus.REFUSED and a is not None
-                   and self.refusals_handled < msg.plan_id <= a.plan_id)
-        if a is not None and (refused or msg.status in (s.ArmStatus.SAFE_HOLD, s.ArmStatus.FAULT)):
-            out.log("arm dropped our trajectory", plan_id=a.plan_id, refused_plan=msg.plan_id, status=str(msg.status),
-                    reason=msg.reason)
-            self.refusals_handled = a.plan_id
+        if a is not None and ((msg.plan_id == a.plan_id and msg.status == s.ArmStatus.REFUSED)
+                              or msg.status in (s.ArmStatus.SAFE_HOLD, s.ArmStatus.FAULT)):
+            out.log("arm dropped our trajectory", plan_id=a.plan_id, status=str(msg.status), reason=msg.reason)
             self.active = None
         return out
 
