@@ -295,10 +295,10 @@ class BaseDriverNode(Node):
 
     def _predicted(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """The filter's state carried from its time to ``now`` (by the commands sent since, if any)."""
-        x, P3 = self.ekf.state_at(now)
         if self._refs and self._refs[0][0] <= self.ekf.t < now:
-            x = extrapolate(self.ekf.x, self.ekf.t, now, self._refs)
-        return x, P3
+            P3 = self.ekf.P[:3, :3]
+            return extrapolate(self.ekf.x, self.ekf.t, now, self._refs), 0.5 * (P3 + P3.T)
+        return self.ekf.state_at(now)
 
     def _predicted_pose(self, now: float) -> tuple[float, float, float]:
         x, _ = self._predicted(now)
