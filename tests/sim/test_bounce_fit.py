@@ -19,6 +19,10 @@ def test_checked_in_surface_is_the_fit(name: str) -> None:
     assert have.cor_vertical == pytest.approx(fitted.cor_vertical, abs=2e-3)
     assert have.friction == pytest.approx(fitted.friction, abs=2e-3)
     assert have.tangential_cor == pytest.approx(fitted.tangential_cor, abs=2e-3)
+    if fitted.tangential_cor_lateral is None:
+        assert have.tangential_cor_lateral is None
+    else:
+        assert have.tangential_cor_lateral == pytest.approx(fitted.tangential_cor_lateral, abs=2e-3)
 
 
 def test_hard_court_reproduces_esthers_multipliers() -> None:
@@ -28,14 +32,34 @@ def test_hard_court_reproduces_esthers_multipliers() -> None:
     assert np.all(np.abs(res[:, 2]) <= 0.021), res  # vertical
 
 
-def test_lab_floor_reproduces_along_and_vertical() -> None:
-    """Known limit: for a ball without spin the isotropic bounce scales vx and vy alike, so the lab's
-    lateral 0.60 (against along 0.37) is out of reach; along and vertical are matched."""
+def test_lab_floor_reproduces_esthers_multipliers() -> None:
+    """ESTHER's lab floor (0.37 along, 0.60 lateral) is out of reach of an isotropic bounce, which
+    scales a flat ball's vx and vy alike; the orthotropic floor meets all three."""
     (res,) = b.fit_residuals(b.LAB_FLOOR, b.FIT_CONDITIONS["lab_floor"])
-    assert abs(res[0]) <= 0.02 and abs(res[2]) <= 0.01
-    along, lateral, _ = b.multipliers((-4.0, -0.6, -6.0), (0.0, 0.0, 0.0), b.LAB_FLOOR, b.FIT_RADIUS_M,
+    assert np.all(np.abs(res) <= 0.01), res
+    iso = b.Surface("iso", b.LAB_FLOOR.cor_vertical, b.LAB_FLOOR.friction, b.LAB_FLOOR.tangential_cor)
+    along, lateral, _ = b.multipliers((-4.0, -0.6, -6.0), (0.0, 0.0, 0.0), iso, b.FIT_RADIUS_M,
                                       b.FIT_INERTIA_FACTOR)
     assert lateral == pytest.approx(along)
+
+
+def test_orthotropic_bounce_keeps_each_axis_within_its_grip_and_the_friction_limit() -> None:
+    """Sliding on one axis while the other grips: the friction impulse stays within mu times the
+    normal one, and on each axis the contact point's slip ends between its own -e_t times the
+    incoming slip and the incoming slip (never reversed past the grip, never grown)."""
+    surf = b.Surface("ortho", 0.7, 0.2, tangential_cor=0.9, tangential_cor_lateral=0.0)
+    r, a = b.FIT_RADIUS_M, b.FIT_INERTIA_FACTOR
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        v = np.array([rng.uniform(-8, 8), rng.uniform(-8, 8), -rng.uniform(0.5, 9)])
+        w = rng.uniform(-300, 300, 3)
+        out = b.bounce(v, w, surf, r, a)
+        dv = np.array(out.velocity[:2]) - v[:2]
+        assert np.hypot(*dv) <= surf.friction * (1 + surf.cor_vertical) * -v[2] + 1e-9
+        c_in = np.array([v[0] - r * w[1], v[1] + r * w[0]])
+        c_out = np.array([out.velocity[0] - r * out.spin[1], out.velocity[1] + r * out.spin[0]])
+        for axis, et in enumerate(surf.tangential_cors):
+            assert -et * abs(c_in[axis]) - 1e-9 <= c_out[axis] * np.sign(c_in[axis]) <= abs(c_in[axis]) + 1e-9
 
 
 def _nominal_first_bounce(scenario: str, topspin_rps: float) -> tuple[np.ndarray, np.ndarray]:

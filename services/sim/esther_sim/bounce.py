@@ -10,14 +10,21 @@ incidence"; 2002 "Grip-slip behavior of a bouncing ball"):
   = 0 is pure rolling; ``e_t`` > 0 is the elastic tangential recoil of a gripping ball); otherwise it
   slides throughout and the friction impulse is ``mu`` times the normal one;
 - the friction impulse at the contact point changes the spin (moment of inertia ``alpha m r^2``);
-  spin about the vertical is untouched.
+  spin about the vertical is untouched;
+- an orthotropic floor (``tangential_cor_lateral`` set) recoils differently along the court (x)
+  and across it (y): the two axes grip each with its own ``e_t`` (they are decoupled: an impulse
+  along x turns the ball about y only); the friction limit stays one circle.
 
 Energy never increases: sliding friction dissipates, and a grip with ``0 <= e_t <= 1`` keeps at most
 the tangential energy it had in the contact frame.
 
 Surfaces are fitted (tests/sim/test_bounce_fit.py re-runs :func:`fit_surface` and checks these
 values) to ESTHER's velocity multipliers (REFERENCE.md) at the incoming conditions of
-:data:`FIT_CONDITIONS`. ``concrete`` is the ITF drop-test base (254 cm onto concrete rebounds
+:data:`FIT_CONDITIONS`. An isotropic floor scales both horizontal components of a ball without spin
+alike, so ESTHER's lab floor (along 0.37, lateral 0.60) can only be an orthotropic one (or its lateral
+figure, fitted on small lateral velocities, an artefact): the lab floor is modelled orthotropic so that
+the lab scenarios meet the floor ESTHER measured; the hard court, whose along and lateral figures
+nearly agree, stays isotropic. ``concrete`` is the ITF drop-test base (254 cm onto concrete rebounds
 135-147 cm).
 """
 
@@ -36,12 +43,14 @@ Vec = tuple[float, float, float]
 
 @dataclass(frozen=True)
 class Surface:
-    """Ground properties: vertical COR, sliding friction, tangential COR at grip."""
+    """Ground properties: vertical COR, sliding friction, tangential COR at grip (along the court;
+    across it too unless ``tangential_cor_lateral`` is set: an orthotropic floor)."""
 
     name: str
     cor_vertical: float
     friction: float
     tangential_cor: float = 0.0
+    tangential_cor_lateral: float | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 < self.cor_vertical < 1.0:
@@ -50,11 +59,19 @@ class Surface:
             raise ValueError(f"surface {self.name}: friction must be >= 0")
         if not 0.0 <= self.tangential_cor <= 1.0:
             raise ValueError(f"surface {self.name}: tangential_cor must be in [0, 1]")
+        if self.tangential_cor_lateral is not None and not 0.0 <= self.tangential_cor_lateral <= 1.0:
+            raise ValueError(f"surface {self.name}: tangential_cor_lateral must be in [0, 1]")
+
+    @property
+    def tangential_cors(self) -> tuple[float, float]:
+        """(along x, across y) tangential COR at grip."""
+        lat = self.tangential_cor if self.tangential_cor_lateral is None else self.tangential_cor_lateral
+        return self.tangential_cor, lat
 
 
 # Fitted by fit_surface() at FIT_CONDITIONS (see tests/sim/test_bounce_fit.py, which refits them).
 INDOOR_HARD = Surface("indoor_hard", cor_vertical=0.71, friction=0.1691, tangential_cor=0.7681)
-LAB_FLOOR = Surface("lab_floor", cor_vertical=0.70, friction=0.30, tangential_cor=0.7373)
+LAB_FLOOR = Surface("lab_floor", cor_vertical=0.70, friction=0.60, tangential_cor=0.7755, tangential_cor_lateral=0.1273)
 # ITF drop test base: bounce height ratio ~0.555 (135-147 of 254 cm) -> e ~0.75 with drag.
 CONCRETE = Surface("concrete", cor_vertical=0.77, friction=0.6, tangential_cor=0.0)
 
@@ -87,15 +104,20 @@ def bounce(velocity: Sequence[float], spin: Sequence[float], surf: Surface, radi
     cx, cy = vx - r * wy, vy + r * wx
     c = math.hypot(cx, cy)
     slide_dv = surf.friction * (1.0 + e) * vn  # the most friction can change v_t (per unit mass)
-    k = a * (1.0 + surf.tangential_cor) / (1.0 + a)  # share of v_c removed from v_t at grip
-    gripped = k * c <= slide_dv
+    et_x, et_y = surf.tangential_cors
+    kx = a * (1.0 + et_x) / (1.0 + a)  # share of v_c removed from v_t at grip, per axis
+    ky = a * (1.0 + et_y) / (1.0 + a)
+    gripped = math.hypot(kx * cx, ky * cy) <= slide_dv
     if c < 1e-12:
         dx = dy = 0.0
         gripped = True
     elif gripped:
-        dx, dy = -k * cx, -k * cy
+        dx, dy = -kx * cx, -ky * cy
     else:
-        dx, dy = -slide_dv * cx / c, -slide_dv * cy / c
+        # Sliding: the friction limit against the slip, no axis pushed past its own grip (an
+        # orthotropic floor's softer axis may grip while the other slides; isotropic: never binds).
+        dx = -math.copysign(min(slide_dv * abs(cx) / c, kx * abs(cx)), cx)
+        dy = -math.copysign(min(slide_dv * abs(cy) / c, ky * abs(cy)), cy)
     # The impulse m*(dx, dy, 0) at (0, 0, -r) turns the ball by r_c x J / I.
     wx2 = wx + dy / (a * r)
     wy2 = wy - dx / (a * r)
@@ -148,32 +170,43 @@ def fit_residuals(surf: Surface, cases: Sequence[FitCase]) -> np.ndarray:
     return np.asarray(out)
 
 
-def fit_surface(name: str, cases: Sequence[FitCase] | None = None) -> Surface:
-    """Least-squares fit of (cor_vertical, friction, tangential_cor) to the cases' multipliers.
+# Surfaces fitted with a tangential COR per axis (see the module's docstring).
+ORTHOTROPIC = frozenset({"lab_floor"})
 
-    The lateral figures weigh a quarter: for a ball without spin across its path an isotropic rigid-ball
-    bounce scales both horizontal components alike, so the model cannot tell ESTHER's along and
-    lateral figures apart (they were fitted on launches whose lateral velocity was small).
+
+def fit_surface(name: str, cases: Sequence[FitCase] | None = None) -> Surface:
+    """Least-squares fit of (cor_vertical, friction, tangential_cor[, tangential_cor_lateral]) to the
+    cases' multipliers.
+
+    An isotropic surface's lateral figures weigh a quarter: for a ball without spin across its path an
+    isotropic rigid-ball bounce scales both horizontal components alike, so the model cannot tell
+    ESTHER's along and lateral figures apart (they were fitted on launches whose lateral velocity was
+    small). An orthotropic one (:data:`ORTHOTROPIC`) fits the lateral figure too, with full weight.
     """
     from scipy.optimize import least_squares
 
     cs = tuple(cases) if cases is not None else FIT_CONDITIONS[name]
-    weights = np.array([1.0, 0.25, 1.0])
+    ortho = name in ORTHOTROPIC
+    weights = np.array([1.0, 1.0 if ortho else 0.25, 1.0])
+
+    def surf(p: np.ndarray) -> Surface:
+        return Surface(name, float(p[0]), float(p[1]), float(p[2]), float(p[3]) if ortho else None)
 
     def res(p: np.ndarray) -> np.ndarray:
-        s = Surface(name, float(p[0]), float(p[1]), float(p[2]))
-        return (fit_residuals(s, cs) * weights).ravel()
+        return (fit_residuals(surf(p), cs) * weights).ravel()
 
     # Starting points on both sides of the grip/slide boundary; keep the best.
     best = None
     for mu0 in (0.3, 0.6, 1.0):
         for et0 in (0.1, 0.5, 0.9):
-            r = least_squares(res, np.array([0.72, mu0, et0]), bounds=([0.3, 0.0, 0.0], [0.99, 2.0, 1.0]))
+            x0 = [0.72, mu0, et0] + ([et0] if ortho else [])
+            lo, hi = [0.3, 0.0, 0.0] + ([0.0] if ortho else []), [0.99, 2.0, 1.0] + ([1.0] if ortho else [])
+            r = least_squares(res, np.array(x0), bounds=(lo, hi))
             if best is None or r.cost < best.cost:
                 best = r
     assert best is not None
-    p = best.x
-    return Surface(name, round(float(p[0]), 4), round(float(p[1]), 4), round(float(p[2]), 4))
+    p = np.round(best.x, 4)
+    return surf(p)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -176,8 +176,11 @@ def _flight(theta: np.ndarray, launch: Any, sc: Any) -> Any:
     from esther_sim.bounce import Surface, court_hall, lab_hall
 
     s0 = sc.hall().surface
+    # An orthotropic floor's lateral recoil is held at its value (the bound's unknowns are the
+    # restitution, the friction and the along-court recoil).
     surf = Surface(s0.name, cor_vertical=float(theta[11]), friction=float(theta[12]),
-                   tangential_cor=float(min(max(theta[13], 0.0), 1.0)))
+                   tangential_cor=float(min(max(theta[13], 0.0), 1.0)),
+                   tangential_cor_lateral=s0.tangential_cor_lateral)
     hall = court_hall(surf) if sc.venue == "court" else lab_hall(surf, sc.feeder_x_m)
     ball = BallParams(mass_kg=launch.mass_kg, radius_m=launch.radius_m, drag_coefficient=float(theta[9]),
                       lift_scale=float(theta[10]))

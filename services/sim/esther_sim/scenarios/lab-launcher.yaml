@@ -1,6 +1,6 @@
 # lab-launcher: the paper's lab trials with the ball launcher 7.5 m from the interception plane
 # (Table I, row 3: 6.79 m/s; lateral IQR 0.28 m, std 0.20 m). The lab floor grips (ESTHER's
-# multipliers 0.37 along, 0.70 vertical): a flat ball fed at 6.79 m/s bounces twice and arrives
+# multipliers 0.37 along, 0.60 across, 0.70 vertical): a flat ball fed at 6.79 m/s bounces twice and arrives
 # far too low, so this launcher puts topspin on (35 rev/s), which the floor turns into forward
 # speed. Success in the lab: the return crosses the feeder's plane above 1.07 m.
 name: lab-launcher
