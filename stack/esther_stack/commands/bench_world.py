@@ -41,11 +41,14 @@ def bench_world(
 ) -> None:
     """The world (ball flight and events, bounce, net, racket contact checks, chair with encoders and IMU,
     arm plant, referee, truth and sensor messages) without rendering: times faster than real time."""
-    rows = [measure(seconds, 500.0, False), measure(seconds, 200.0, False), measure(min(seconds, 10.0), 500.0, True)]
+    # First the world service's defaults (200 Hz tick, LiDAR on), then without the LiDAR's ray casting,
+    # then a finer tick.
+    rows = [measure(seconds, 200.0, True), measure(seconds, 200.0, False), measure(seconds, 500.0, True)]
     for r in rows:
         typer.echo(f"  tick {r['tick_hz']:>5.0f} Hz, lidar {'on ' if r['lidar'] else 'off'}: "
                    f"{r['x_real_time_cpu']:6.1f}x real time (cpu), {r['x_real_time_wall']:6.1f}x (wall), "
                    f"{r['trials']} trials, {r['messages']} messages")
+    typer.echo("  goal: 50x real time without rendering")
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps({"benchmark": "world", "goal_x_real_time": 50.0, "runs": rows}, indent=2))
