@@ -1,8 +1,9 @@
 """LiDAR odometry: kiss-icp on each scan, turned into the base's displacement between two scans.
 
 kiss-icp tracks the sensor; the base's displacement follows through the mount (T_b = M T_s M^-1).
-Each point's time within the revolution comes from its azimuth (the sensor turns counter-clockwise
-from +x), so kiss-icp can deskew the scan; the registered pose is then the scan's middle time.
+Each point's time within the revolution is the source's (a real Puck's firing times) or comes from
+its azimuth (the simulated sensor turns counter-clockwise from +x), so kiss-icp can deskew the scan;
+the registered pose is then the scan's middle time.
 """
 
 from __future__ import annotations
@@ -47,12 +48,19 @@ class LidarOdometry:
         self._last_pose: np.ndarray | None = None
         self.scans = 0
 
-    def register(self, points: np.ndarray, stamp: float, duration_s: float) -> Delta | None:
-        """Register one revolution (sensor frame, firing order); the base's motion since the last one."""
+    def register(self, points: np.ndarray, stamp: float, duration_s: float,
+                 times_s: np.ndarray | None = None) -> Delta | None:
+        """Register one revolution (sensor frame, firing order); the base's motion since the last one.
+
+        ``times_s``: each point's firing time after ``stamp`` (a real Puck's); None: from its azimuth.
+        """
         if points.shape[0] < 100:
             return None  # too few returns to register (a blinded or broken sensor)
-        az = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2.0 * math.pi) / (2.0 * math.pi)
-        self._icp.register_frame(np.ascontiguousarray(points, dtype=np.float64), az.astype(np.float64))
+        if times_s is None:
+            frac = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2.0 * math.pi) / (2.0 * math.pi)
+        else:
+            frac = np.asarray(times_s, dtype=np.float64) / max(duration_s, 1e-6)
+        self._icp.register_frame(np.ascontiguousarray(points, dtype=np.float64), frac.astype(np.float64))
         pose = np.asarray(self._icp.last_pose)
         self.scans += 1
         prev, self._last_pose = self._last_pose, pose

@@ -281,11 +281,12 @@ class MapLocalizer:
         self.grid = _grid_for(self.footprints)
 
     def base_points(self, pts: F64, stamp: float, duration_s: float, t_ref: float, v: float,  # noqa: PLR0917
-                    omega: float) -> tuple[F64, F64]:
+                    omega: float, times_s: F64 | None = None) -> tuple[F64, F64]:
         """Usable returns as (x, y) in the base frame at ``t_ref`` and their heights above the floor.
 
-        The sensor turns counter-clockwise from its +x axis: a return's firing time is
-        ``stamp + duration_s * azimuth / 2 pi``; the base moved from there to ``t_ref`` at (v, omega).
+        A return's firing time is ``stamp + times_s`` when given; otherwise the sensor is taken to
+        turn counter-clockwise from its +x axis (the simulated one): ``stamp + duration_s * azimuth /
+        2 pi``. The base moved from there to ``t_ref`` at (v, omega).
         """
         p = self.params
         if pts.size == 0:
@@ -298,11 +299,14 @@ class MapLocalizer:
         if len(idx) > p.max_points:
             idx = idx[np.linspace(0, len(idx) - 1, p.max_points).astype(np.intp)]
         sx, sy, bz = pts[idx, 0], pts[idx, 1], bz[idx]
-        az = np.mod(np.arctan2(sy, sx), 2.0 * math.pi)
+        if times_s is None:
+            rel = duration_s * np.mod(np.arctan2(sy, sx), 2.0 * math.pi) / (2.0 * math.pi)
+        else:
+            rel = times_s[idx]
         c, s = math.cos(self.mount_yaw), math.sin(self.mount_yaw)
         bx, by = mx + c * sx - s * sy, my + s * sx + c * sy
         # the base's pose at each firing time in the base frame at t_ref (unicycle, second order)
-        dt = stamp + duration_s * az / (2.0 * math.pi) - t_ref
+        dt = stamp + rel - t_ref
         th = omega * dt
         ox, oy = v * dt * np.cos(0.5 * th), v * dt * np.sin(0.5 * th)
         ct, st = np.cos(th), np.sin(th)
@@ -342,9 +346,14 @@ class MapLocalizer:
         return Jw @ J.T, Jw @ r, float(wt @ (r * r)), float(wt.sum())
 
     def register(self, pts: F64, stamp: float, duration_s: float, t_ref: float,  # noqa: PLR0917
-                 pose: tuple[float, float, float], v: float, omega: float) -> PoseFix | Refusal:
-        """The base's pose at ``t_ref`` from one revolution (sensor frame), starting from ``pose``."""
-        out = self._register(pts, stamp, duration_s, t_ref, pose, v, omega)
+                 pose: tuple[float, float, float], v: float, omega: float,
+                 times_s: F64 | None = None) -> PoseFix | Refusal:
+        """The base's pose at ``t_ref`` from one revolution (sensor frame), starting from ``pose``.
+
+        ``times_s``: each point's firing time after ``stamp`` (a real Puck's, from its packets); None:
+        from the azimuth (the simulated sensor's rule, see :meth:`base_points`).
+        """
+        out = self._register(pts, stamp, duration_s, t_ref, pose, v, omega, times_s)
         if isinstance(out, Refusal):
             self.refused[out.reason] += 1
         else:
@@ -352,9 +361,10 @@ class MapLocalizer:
         return out
 
     def _register(self, pts: F64, stamp: float, duration_s: float, t_ref: float,  # noqa: PLR0917
-                  pose: tuple[float, float, float], v: float, omega: float) -> PoseFix | Refusal:
+                  pose: tuple[float, float, float], v: float, omega: float,
+                  times_s: F64 | None) -> PoseFix | Refusal:
         p = self.params
-        q, z = self.base_points(pts, stamp, duration_s, t_ref, v, omega)
+        q, z = self.base_points(pts, stamp, duration_s, t_ref, v, omega, times_s)
         if len(q) < p.min_inliers:
             return Refusal("too_few_points", f"{len(q)} usable returns")
         x, y, yaw = pose
