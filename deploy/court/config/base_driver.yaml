@@ -5,3 +5,8 @@ link:
   type: serial
   port: /dev/ttyACM0
   baudrate: 500000
+lidar:
+  source:
+    type: velodyne  # the Puck's UDP data packets, on its factory data port
+    host: 0.0.0.0
+    port: 2368

@@ -12,6 +12,15 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from esther_base_driver.lidar_source import (
+    LidarError,
+    LidarSource,
+    Scan,
+    SimLidarSettings,
+    SimLidarSource,
+    VelodyneSettings,
+    VelodyneSource,
+)
 from esther_base_driver.link import LinkError, McuLink, SerialLinkSettings
 from esther_base_driver.localization import IV, IW, BaseEkf, EkfParams, WheelOdometry, extrapolate
 from esther_base_driver.map_loc import (
@@ -28,7 +37,6 @@ from esther_base_driver.safety import (
     CourtMap,
     ObstacleFilter,
     clamp_to_fence,
-    decode_scan,
     free_distance,
     load_court_map,
 )
@@ -38,12 +46,20 @@ from esther_shared.node import Node, ServiceSettings
 from esther_shared.robot import CHAIR
 
 LinkSettings = Annotated[SerialLinkSettings | SimMcuSettings, Field(discriminator="type")]
+LidarSourceSettings = Annotated[SimLidarSettings | VelodyneSettings, Field(discriminator="type")]
 
 
 class LidarSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     enabled: bool = True
+    # Where the revolutions come from: the simulated world's scans on the bus (sim), or a real Puck's
+    # UDP packets (velodyne: host, port 2368, ...; see lidar_source.py).
+    source: LidarSourceSettings = Field(default_factory=SimLidarSettings)
+    # No scan for this long is reported (health degraded, `lidar_silent` in the state's faults): ten
+    # revolutions at 20 Hz, far beyond a lost packet or a busy node. The driver keeps running on
+    # wheels and IMU alone meanwhile.
+    silence_timeout_ms: float = Field(default=500.0, gt=0.0)
     # The Puck on its mast behind the arm (base link frame: x forward, z up from the ground).
     mount_xyz: tuple[float, float, float] = (-0.35, 0.0, 1.35)
     mount_yaw: float = 0.0
@@ -209,6 +225,8 @@ class BaseDriverNode(Node):
             except ImportError as exc:
                 ctx.log.error("LiDAR odometry off: kiss-icp is not installed (%s)", exc)
         self.blocked = False
+        self.lidar_source: LidarSource | None = None
+        self.lidar_error = ""
 
         self.pub_cmd = ctx.bus.publisher(k.base_command)
         self.pub_state = ctx.bus.publisher(k.base_state)
@@ -224,7 +242,7 @@ class BaseDriverNode(Node):
         if st.use_sim_imu:
             ctx.bus.subscribe(k.sim_chair_imu, self.on_imu)
         if st.lidar.enabled:
-            ctx.bus.subscribe(k.sim_lidar, self.on_scan, latest_only=True)
+            self._connect_lidar()
         self._connect()
         ctx.scheduler.call_every(1.0 / st.control_rate_hz, self.control_tick)
         ctx.scheduler.call_every(1.0 / st.state_rate_hz, self.publish_state)
@@ -243,6 +261,33 @@ class BaseDriverNode(Node):
         from esther_base_driver.link import SerialLink
 
         return SerialLink(ls)
+
+    def _make_lidar_source(self) -> LidarSource:
+        src = self.st.lidar.source
+        ctx = self.ctx
+        if isinstance(src, VelodyneSettings):
+            return VelodyneSource(src, self.on_scan, ctx.scheduler, ctx.clock)
+        return SimLidarSource(self.on_scan, ctx.clock, ctx.bus, ctx.keys, ctx.log)
+
+    def _connect_lidar(self) -> None:
+        """Open the LiDAR source; retried every ``link_retry_s`` (a port taken by another process)."""
+        source = self._make_lidar_source()
+        try:
+            source.connect()
+        except LidarError as exc:
+            self.lidar_error = str(exc)
+            self.ctx.log.error("lidar: %s (retrying every %.1f s)", exc, self.st.link_retry_s)
+            self.ctx.scheduler.call_later(self.st.link_retry_s, self._connect_lidar)
+            return
+        self.lidar_source = source
+        self.lidar_error = ""
+
+    def _lidar_silent(self, now: float) -> bool:
+        if not self.st.lidar.enabled:
+            return False
+        if self.lidar_source is None:
+            return True
+        return self.lidar_source.silent_for(now) * 1e3 > self.st.lidar.silence_timeout_ms
 
     def _connect(self) -> None:
         link = self._make_link()
@@ -289,8 +334,7 @@ class BaseDriverNode(Node):
                 v, omega = data
                 self.ekf.wheels(t, v, omega, CHAIR.track_m)
             else:
-                pts, msg = data
-                self._scan_at(t, pts, msg)
+                self._scan_at(t, data[0])
         self.ekf.predict(horizon)  # the covariance grows while nothing is measured
 
     def _predicted(self, now: float) -> tuple[np.ndarray, np.ndarray]:
@@ -313,14 +357,11 @@ class BaseDriverNode(Node):
             return
         self._queue(msg.stamp, "imu", (msg.gyro[2], msg.accel[0]))
 
-    def on_scan(self, msg: s.LidarScan, key: str) -> None:
-        try:
-            pts = decode_scan(msg.points_b64, msg.count)
-        except ValueError as exc:
-            self.ctx.log.warning("lidar scan refused: %s", exc)
-            return
+    def on_scan(self, scan: Scan) -> None:
+        """A revolution from the LiDAR source (on the node's scheduler): obstacles now, fixes in turn."""
+        pts = scan.points
         now = self.ctx.clock.now()
-        t_end = msg.stamp + msg.duration_s
+        t_end = scan.end
         if not (now - 10.0 <= t_end <= now + self.st.imu_max_lead_ms / 1e3):
             self.ctx.log.warning("lidar scan refused: it ends %.3f s from now", t_end - now)
             return
@@ -329,16 +370,16 @@ class BaseDriverNode(Node):
             self.map_loc.refused["stale"] += 1  # its deskew would extrapolate too far
             return
         if self.map_loc is not None or self.lidar_odom is not None:
-            self._queue(min(t_end, now), "scan", (pts, msg))
+            self._queue(min(t_end, now), "scan", (scan,))
 
-    def _scan_at(self, t: float, pts: np.ndarray, msg: s.LidarScan) -> None:
+    def _scan_at(self, t: float, scan: Scan) -> None:
         """A revolution ending at ``t``, the filter's time: map fix and LiDAR odometry."""
         if self.map_loc is not None:
-            self._localize(t, pts, msg)
+            self._localize(t, scan)
         if self.lidar_odom is None:
             return
         try:
-            delta = self.lidar_odom.register(pts, msg.stamp, msg.duration_s)
+            delta = self.lidar_odom.register(scan.points, scan.stamp, scan.duration_s, scan.times_s)
         except Exception as exc:  # a registration failure must not stop the driver
             self.ctx.log.warning("lidar odometry failed on a scan: %s", exc)
             self.ekf.clone()
@@ -348,13 +389,14 @@ class BaseDriverNode(Node):
         else:
             self.ekf.lidar_delta(t, delta.dx, delta.dy, delta.dyaw)
 
-    def _localize(self, t: float, pts: np.ndarray, msg: s.LidarScan) -> None:
+    def _localize(self, t: float, scan: Scan) -> None:
         """Register the scan to the map from the filter's pose at the scan's end; fuse the fix."""
         assert self.map_loc is not None
         self.ekf.predict(t)
         x = self.ekf.x
         try:
-            fix = self.map_loc.register(pts, msg.stamp, msg.duration_s, t, self.ekf.pose, float(x[IV]), float(x[IW]))
+            fix = self.map_loc.register(scan.points, scan.stamp, scan.duration_s, t, self.ekf.pose, float(x[IV]),
+                                        float(x[IW]), scan.times_s)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
             self.map_loc.refused["error"] += 1
             self.ctx.log.warning("map localization failed on a scan: %s", exc)
@@ -628,6 +670,8 @@ class BaseDriverNode(Node):
             faults.append("link_down")
         if self.blocked:
             faults.append("path_blocked")
+        if self._lidar_silent(now):
+            faults.append("lidar_silent")
         vals = [float(v) for v in x[:5]]
         if not self._check_localization(now, x, P3):
             return
@@ -652,11 +696,21 @@ class BaseDriverNode(Node):
             ml = self.map_loc
             refused = ", ".join(f"{k} {v}" for k, v in sorted(ml.refused.items())) or "none"
             summary += f"; map fixes {self.ekf.fix_updates}, relocks {self.ekf.relocks}, refused: {refused}"
+        last_error = self.link_error or h.last_error
         level = h.level
+        if self.st.lidar.enabled:
+            src = self.lidar_source
+            summary += f"; {src.summary()}" if src is not None else "; lidar: not open"
+            if self._lidar_silent(now):
+                quiet = f"{src.silent_for(now):.1f} s" if src is not None else "not open"
+                summary += f" (no scan: {quiet})"
+                last_error = last_error or self.lidar_error or f"no LiDAR scan for {quiet}"
+                if level == s.HealthLevel.OK:
+                    level = s.HealthLevel.DEGRADED
         if not self._link_alive(now):
             level = s.HealthLevel.ERROR
         return h.model_copy(update={"level": level, "summary": summary[:200],
-                                    "last_error": (self.link_error or h.last_error)[:500],
+                                    "last_error": last_error[:500],
                                     "rate_hz": self.st.control_rate_hz})
 
     def stop(self) -> None:
@@ -666,3 +720,6 @@ class BaseDriverNode(Node):
         if self.link is not None:
             self.link.close()
             self.link = None
+        if self.lidar_source is not None:
+            self.lidar_source.close()
+            self.lidar_source = None
