@@ -283,6 +283,18 @@ def test_bad_input_is_refused(noisy: StereoRenderer) -> None:
     assert noisy.project_ball(noisy.rig.pose.apply([0.0, 0.0, -2.0])) is None
 
 
+def test_noise_is_zero_mean_and_the_response_linear(clean: StereoRenderer, noisy: StereoRenderer) -> None:
+    # A frame adds or subtracts a noise field: the two average to the noise-free image exactly,
+    # down to the tags' black print (~8 DN), which clipping to make room for the noise once raised
+    # to 16 DN while the edge pixels kept their values (every tag edge moved toward the white).
+    base = clean.render(0.0).astype(np.int32)
+    assert (base < 12).sum() > 100  # the black print is in view
+    up = noisy._base_frame(0, True).astype(np.int32)
+    down = noisy._base_frame(0, False).astype(np.int32)
+    np.testing.assert_array_equal(up + down, 2 * base)
+    assert np.abs(up - base).mean() > 1.0  # and there is noise
+
+
 def test_static_views_kept_on_disk(tmp_path, monkeypatch) -> None:
     from esther_sim import render
 

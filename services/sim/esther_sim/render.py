@@ -314,11 +314,20 @@ _CACHE: OrderedDict[str, tuple[_EyeView, _EyeView]] = OrderedDict()
 _CACHE_SIZE = 12
 # Frame noise: NOISE_FRAMES pre-scaled noise fields per renderer, each with the variance of the
 # sensor's noise at the static scene's pixel values; a frame adds or subtracts one of them (16
-# combinations, never the previous one) in one 8-bit pass without overflow: the static image keeps
-# NOISE_HEADROOM_DN from 0 and 255 and each field is clipped to +-NOISE_HEADROOM_DN (4.7 sigma for
-# the brightest pixels' 3.4 DN). One pass over the frame is most of a frame's cost at HD.
+# combinations, never the previous one) in one 8-bit pass without overflow: each field is clipped,
+# pixel by pixel and symmetrically (zero mean), to the smallest of NOISE_HEADROOM_DN (4.7 sigma for
+# the brightest pixels' 3.4 DN) and the pixel's distance from 0 and 255. The static image itself is
+# not clipped to make room: clipping it (black tag print at 8 DN raised to 16, edge pixels kept) bent
+# the sensor's linear response and moved every tag edge's 50% crossing ~0.025 px toward the white,
+# up to 1 cm of bias in a rig's calibration. One pass over the frame is most of a frame's cost at HD.
 NOISE_FRAMES = 8
 NOISE_HEADROOM_DN = 16
+
+
+def _noise_limit(values: F32) -> F32:
+    """The symmetric noise bound at pixel values ``values`` that keeps value +- noise in 0..255."""
+    v = np.clip(values, 0.0, 255.0)
+    return np.minimum(np.float32(NOISE_HEADROOM_DN), np.minimum(v, 255.0 - v)).astype(np.float32)
 
 
 def _illumination(cam: CameraModel, light: Lighting) -> F32:
@@ -574,11 +583,10 @@ class StereoRenderer:
         self.noise = noise
         self.views = _static_views(rig, self.resolution, self.scene, cache_dir)
         lit = np.concatenate([v.lit for v in self.views], axis=1)
+        self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
         if noise:
-            lo, hi = NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN
-            self._static_u8 = np.clip(np.rint(lit), lo, hi).astype(np.uint8)
             sigma = self._sigma_of(lit)
-            lim = NOISE_HEADROOM_DN
+            lim = _noise_limit(self._static_u8.astype(np.float32))
             nrng = np.random.default_rng([seed, 7919])
             # One field of normal draws, 1/8 larger than the frame; field i is its window at a
             # random offset, so each pixel gets NOISE_FRAMES different draws (drawing them all
@@ -591,7 +599,6 @@ class StereoRenderer:
             self._noise = [np.clip(np.rint(draws[o:o + n_px].reshape(sigma.shape) * sigma), -lim, lim)
                            .astype(np.int8).view(np.uint8) for o in offsets]
         else:
-            self._static_u8 = np.clip(np.rint(lit), 0, 255).astype(np.uint8)
             self._noise = []
         self._last_noise: tuple[int, bool] = (-1, False)
         self.reuse_frames = reuse_frames
@@ -808,7 +815,9 @@ class StereoRenderer:
         if noise:
             # Noise at the composited values, drawn afresh.
             n = self.rng.standard_normal(val.shape, dtype=np.float32)
-            val = np.clip(val, NOISE_HEADROOM_DN, 255 - NOISE_HEADROOM_DN) + n * self._sigma_of(val.astype(np.float32))
+            v32 = np.clip(val, 0.0, 255.0).astype(np.float32)
+            lim = _noise_limit(v32)
+            val = v32 + np.clip(n * self._sigma_of(v32), -lim, lim)
         ys, xs = slice(y0, y0 + changed.shape[0]), slice(x0 + e * self.width, x1 + e * self.width)
         region = frame[ys, xs]
         if self.reuse_frames:
