@@ -295,6 +295,22 @@ def test_noise_is_zero_mean_and_the_response_linear(clean: StereoRenderer, noisy
     assert np.abs(up - base).mean() > 1.0  # and there is noise
 
 
+@pytest.mark.parametrize("ss", [2, 3, 4])
+def test_supersamples_take_every_column_and_row_of_the_pixel(ss: int) -> None:
+    # n-rooks: an edge along a pixel axis is seen in steps of 1/ss^2 px (a regular grid: 1/ss px,
+    # the same step all along a tag's upright edge, which no line fit averages out).
+    from esther_sim.render import _subpixel_offsets
+
+    offs = _subpixel_offsets(ss)
+    n = ss * ss
+    assert offs.shape == (n, 2) and np.abs(offs).max() < 0.5
+    for axis in (0, 1):
+        assert sorted(np.rint((offs[:, axis] + 0.5) * n - 0.5).astype(int)) == list(range(n))
+    np.testing.assert_allclose(offs.mean(axis=0), 0.0, atol=1e-12)  # centred on the pixel centre
+    gaps = np.linalg.norm(offs[:, None] - offs[None], axis=2) + np.eye(n)
+    assert gaps.min() > 1.5 / n  # spread over the pixel, not along its diagonal (1.41 / n)
+
+
 def test_static_views_kept_on_disk(tmp_path, monkeypatch) -> None:
     from esther_sim import render
 

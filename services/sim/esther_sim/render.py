@@ -9,11 +9,13 @@ sensor noise. See services/sim/README.md ("Stereo rendering") for the API and co
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 import os
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import cache
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -330,6 +332,31 @@ def _noise_limit(values: F32) -> F32:
     return np.minimum(np.float32(NOISE_HEADROOM_DN), np.minimum(v, 255.0 - v)).astype(np.float32)
 
 
+@cache
+def _subpixel_offsets(ss: int) -> F64:
+    """``ss * ss`` sample offsets in a pixel (-0.5..0.5), one in each of ``ss * ss`` columns and
+    each of as many rows (n-rooks), spread widest (the largest smallest distance between two):
+    the best permutation for 4 samples (the rotated grid), the best rank-1 lattice for more.
+    A regular ss x ss grid sees an edge near a pixel axis (a tag's edges on the box's vertical
+    faces) in steps of 1/ss px, the same step all along the edge: up to 1/(2 ss) px of position
+    error that no fit along the edge averages out; these patterns' step is 1/ss^2 px."""
+    n = ss * ss
+    if n == 1:
+        return np.zeros((1, 2))
+    k = np.arange(n)
+    if n <= 4:
+        rows = [np.array(q) for q in itertools.permutations(range(n))]
+    else:
+        rows = [k * g % n for g in range(1, n) if math.gcd(g, n) == 1]
+
+    def spread(r: NDArray[np.int64]) -> float:
+        d = np.hypot(k[:, None] - k[None, :], r[:, None] - r[None, :]) + np.eye(n) * 4.0 * n
+        return float(d.min())
+
+    best = max(rows, key=spread)
+    return np.stack([(k + 0.5) / n, (best + 0.5) / n], axis=1) - 0.5
+
+
 def _illumination(cam: CameraModel, light: Lighting) -> F32:
     w, h = cam.size
     u = (np.arange(w, dtype=np.float32) + 0.5) / w - 0.5
@@ -441,9 +468,7 @@ def _trace_eye(cam: CameraModel, pose: Pose, light: Lighting, scene: Scene) -> _
         idx = np.flatnonzero(sel.ravel())
         if ss <= 1 or not len(idx):
             continue
-        offs = (np.arange(ss) + 0.5) / ss - 0.5
-        ox, oy = np.meshgrid(offs, offs)
-        sub = np.stack([ox.ravel(), oy.ravel()], axis=1)  # (ss*ss, 2)
+        sub = _subpixel_offsets(ss)  # (ss*ss, 2)
         per = max(1, chunk // (ss * ss))
         for s in range(0, len(idx), per):
             ii = idx[s:s + per]
