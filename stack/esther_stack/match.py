@@ -77,9 +77,13 @@ def service_plan(cfg: MatchConfig) -> list[tuple[str, str, dict[str, Any]]]:
                                              "camera": {"type": "sim", "layout": "court", "resolution": cfg.resolution,
                                                         "fps": cfg.rig_rate_hz}}))
     x, y, yaw = CHAIR_HOME
+    strategizer: dict[str, Any] = {"bus": bus, "chair_yaw_rad": yaw}
+    target = _scenario(cfg.scenario).return_target_m
+    if target is not None:
+        strategizer["aim_point_m"] = list(target)
     plan += [
         ("fusion", "fusion", {"bus": bus}),
-        ("strategizer", "strategizer", {"bus": bus, "chair_yaw_rad": yaw}),
+        ("strategizer", "strategizer", strategizer),
         ("base_driver", "base_driver", {"bus": bus, "link": {"type": "sim", "rc_switch": "autonomous"},
                                         "initial_x": x, "initial_y": y, "initial_yaw": yaw,
                                         "lidar": {"enabled": cfg.with_lidar}}),
@@ -147,10 +151,14 @@ class HarnessMatch:
     wall_s: float = 0.0
 
 
-def plane_x(scenario: str) -> float:
+def _scenario(name: str) -> Any:
     from esther_sim.feeder import load_scenario
 
-    return load_scenario(scenario).plane_x_m
+    return load_scenario(name)
+
+
+def plane_x(scenario: str) -> float:
+    return float(_scenario(scenario).plane_x_m)
 
 
 def build_harness(cfg: MatchConfig) -> HarnessMatch:

@@ -114,6 +114,9 @@ class Scenario(_Model):
     air: AirSpec = AirSpec()
     feeder: FeederSpec
     reference: Reference = Reference()
+    # Where the robot is to send its returns: the match gives it to the strategizer as its aim point.
+    # None: the strategizer's own (the far court's centre).
+    return_target_m: tuple[float, float, float] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> Scenario:

@@ -7,6 +7,7 @@ description: Lab (11 m x 4.57 m, no lines), a person feeding with a racket 7.5 m
 venue: lab            # court (net, lines, indoor hall) or lab (11 m x 4.57 m, no lines)
 surface: lab_floor    # indoor_hard, lab_floor or concrete (bounce.py)
 plane_x_m: 0.0          # the hitting plane through the robot's centre (the robot starts at the origin)
+return_target_m: [7.5, 0.0, 1.6]  # returns aimed at the feeder, crossing its plane at 1.6 m (success: above 1.07 m; the ceiling is at 4 m)
 ball_variation: true    # each ball's mass, diameter and drag drawn within the ITF ranges
 air:
   density_kg_m3: 1.225
