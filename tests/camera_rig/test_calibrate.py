@@ -95,6 +95,43 @@ def test_tag_corners_are_found_subpixel_on_an_image() -> None:
     assert np.abs(found[7] - dst).max() < 0.25
 
 
+def area_sampled_tag(angle_deg: float, shift: tuple[float, float],
+                     side_px: float = 36.0) -> tuple[np.ndarray, np.ndarray]:
+    """Tag 7 drawn as a sensor sees it (each pixel the mean over its area: warped at x16 and
+    averaged 16x16), nearly upright (the tags on the box's vertical faces), foreshortened across,
+    with the print's black and the card's white (10, 230 DN); also its true corners."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    tag = cv2.copyMakeBorder(cv2.aruco.generateImageMarker(dictionary, 7, 80), 40, 40, 40, 40,
+                             cv2.BORDER_CONSTANT, value=255)
+    src = np.array([[40, 40], [120, 40], [120, 120], [40, 120]], np.float64) - 0.5
+    a = np.radians(angle_deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    square = np.array([[-0.75, -1.0], [0.75, -1.0], [0.75, 1.0], [-0.75, 1.0]]) * side_px / 2
+    dst = square @ rot.T + np.array([80.0, 60.0]) + np.asarray(shift)
+    H = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+    S = 16
+    T = np.diag([float(S), float(S), 1.0])
+    T[:2, 2] = (S - 1) / 2
+    hi = cv2.warpPerspective(tag, T @ H, (160 * S, 120 * S), flags=cv2.INTER_NEAREST, borderValue=255)
+    img = 10.0 + hi.reshape(120, S, 160, S).mean(axis=(1, 3)) * (220.0 / 255.0)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8), dst
+
+
+def test_tag_corners_do_not_depend_on_the_edges_subpixel_phase() -> None:
+    # An edge running nearly along a pixel axis crosses the pixels at the same phase all along it;
+    # the 50% crossing of an interpolated profile is off by up to ~0.08 px at some phases, and that
+    # error, the same all along the edge, tilted the fitted edges (corners up to 0.22 px off here).
+    det = make_tag_detector()
+    worst = 0.0
+    for angle in (0.3, 0.8, 1.5):
+        for sh in (0.0, 0.25, 0.5, 0.75):
+            img, truth = area_sampled_tag(angle, (sh, 0.37 * sh))
+            found = detect_tags(det, img)
+            assert list(found) == [7]
+            worst = max(worst, float(np.abs(found[7] - truth).max()))
+    assert worst < 0.04
+
+
 def test_noise_fit_recovers_a_quadratic() -> None:
     rng = np.random.default_rng(1)
     D = rng.uniform(3.0, 11.0, 4000)

@@ -85,16 +85,39 @@ def detect_tags(detector: Any, image: Image) -> dict[int, F64]:
     return out
 
 
-def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5) -> F64 | None:
-    """Corners as intersections of the four outer edges, each fitted to its sub-pixel edge points.
+def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5, passes: int = 2) -> F64 | None:
+    """Corners as intersections of the four outer edges, each a line through sub-pixel edge points.
 
     CORNER_REFINE_APRILTAG leaves corners ~0.5 px off OpenCV's pixel-centre convention (measured
-    on rendered tags against their true projection) and corner detectors are biased on the
-    blurred L-shaped corners of a tag. An edge's 50% crossing between the black border and the
-    white margin is unbiased under symmetric blur, and a line through many of them averages noise.
+    on rendered tags against their true projection), and corner detectors are biased on the
+    blurred L-shaped corners of a tag. Each edge is sampled across at many points along it; the
+    edge's position on a profile is where the step would have to be to hold the profile's area:
+    ``t = b - integral_a^b (I - dark) / (light - dark)`` over a window ``[a, b]`` whose ends lie on
+    the black border and on the white margin. A pixel integrates the light over its area, so this
+    is exact for an antialiased step whatever its sub-pixel phase; the 50% crossing of the
+    interpolated profile is not (up to ~0.08 px off, the same all along an edge that runs nearly
+    along a pixel axis, as the tags' edges on the box's vertical faces do: no line fit averages it
+    out, and it tilted the fitted edges by up to 0.2 px end to end). The first pass is centred on
+    the detector's corners, the next on the previous pass's, so that the window's inner half lies
+    on the one-cell black border and not on the data bits inside it.
     """
     g = np.asarray(gray, dtype=np.float32)
+    start = np.asarray(corners, dtype=float).reshape(4, 2)
+    sides = [float(np.linalg.norm(start[(k + 1) % 4] - start[k])) for k in range(4)]
+    current = start
+    for _ in range(max(1, passes)):
+        nxt = _refine_pass(g, current, step_px)
+        if nxt is None:
+            return None
+        current = nxt
+    if np.max(np.linalg.norm(current - start, axis=1)) > max(2.0, np.mean(sides) / 16.0):
+        return None  # the fit wandered: keep the detector's corners
+    return current
+
+
+def _refine_pass(g: NDArray[np.float32], corners: F64, step_px: float) -> F64 | None:
     sides = [float(np.linalg.norm(corners[(k + 1) % 4] - corners[k])) for k in range(4)]
+    dt = 0.125  # px between samples across an edge
     lines = []
     for k in range(4):
         # The cell size across edge k (tag36h11: 6x6 data bits inside a one-cell black border) is
@@ -102,7 +125,8 @@ def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5) -> F64 |
         cell = (sides[(k + 1) % 4] + sides[(k + 3) % 4]) / 16.0
         if cell < 1.5:
             return None
-        offs = np.arange(-0.75 * cell, 0.75 * cell + 1e-9, 0.25, dtype=np.float32)
+        half = 0.6 * cell  # the area window: past the blurred step (~1 px) on either side
+        offs = np.arange(-0.75 * cell, 0.75 * cell + 1e-9, dt, dtype=np.float32)
         c0, c1 = corners[k], corners[(k + 1) % 4]
         L = float(np.linalg.norm(c1 - c0))
         d = (c1 - c0) / L
@@ -111,24 +135,28 @@ def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5) -> F64 |
         base = c0[None, :] + s[:, None] * d[None, :]
         pts = base[:, None, :] + offs[None, :, None] * n[None, None, :]
         prof = cv2.remap(g, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR)
-        inner = offs < -0.35 * cell
-        outer = offs > 0.35 * cell
-        dark = prof[:, inner].mean(axis=1)
-        light = prof[:, outer].mean(axis=1)
-        ok = light - dark > 20.0
-        mid = (dark + light) / 2.0
-        found = []
-        for j in np.nonzero(ok)[0]:
-            row = prof[j] - mid[j]
-            cross = np.nonzero((row[:-1] < 0) & (row[1:] >= 0))[0]
-            if len(cross) != 1:
-                continue
-            a = int(cross[0])
-            t = offs[a] + (offs[a + 1] - offs[a]) * (-row[a]) / (row[a + 1] - row[a])
-            found.append(base[j] + t * n)
-        if len(found) < 4:
+        inner = offs < -0.4 * cell
+        outer = offs > 0.4 * cell
+        # The edge's two levels, as medians over its whole length: robust to a sample that
+        # reaches a white data bit or an occluder, and noise-free enough to normalise each profile.
+        dark = float(np.median(prof[:, inner]))
+        light = float(np.median(prof[:, outer]))
+        if light - dark < 20.0:
             return None
-        line = cv2.fitLine(np.asarray(found, np.float32), cv2.DIST_L2, 0, 0.01, 0.01).reshape(4)
+        mid = (dark + light) / 2.0
+        win = np.abs(offs) <= half + 1e-6
+        w = offs[win]
+        f = np.clip((prof[:, win] - dark) / (light - dark), -0.5, 1.5)
+        area = (f[:, 1:] + f[:, :-1]).sum(axis=1) * (dt / 2.0)  # trapezoids
+        t = float(w[-1]) - area
+        # A row shows this edge if it is dark inside and light outside and its step lies well
+        # inside the window (else the window does not cover the whole blurred step).
+        ok = ((prof[:, inner].mean(axis=1) < mid) & (prof[:, outer].mean(axis=1) > mid)
+              & (np.abs(t) < half - 0.5))
+        if ok.sum() < 4:
+            return None
+        found = base[ok] + t[ok, None] * n[None, :]
+        line = cv2.fitLine(found.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).reshape(4)
         lines.append(line)
     out = np.zeros((4, 2))
     for k in range(4):
@@ -139,8 +167,6 @@ def refine_tag_corners(gray: Image, corners: F64, step_px: float = 0.5) -> F64 |
             return None
         u = np.linalg.solve(A, np.array([x2 - x1, y2 - y1], dtype=float))
         out[k] = (x1 + u[0] * vx1, y1 + u[0] * vy1)
-    if np.max(np.linalg.norm(out - corners, axis=1)) > max(2.0, np.mean(sides) / 16.0):
-        return None  # the fit wandered: keep the detector's corners
     return out
 
 
