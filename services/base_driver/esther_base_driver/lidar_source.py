@@ -320,7 +320,7 @@ class VelodyneSource(LidarSource):
         self._sock = sock
         self.connected_at = self.clock.now()
         self._reset_revolution()
-        self._timer = self.scheduler.call_every(st.poll_period_ms / 1e3, self.poll)
+        self._timer = self.scheduler.call_every(st.poll_period_ms / 1e3, self._poll_tick)
 
     def close(self) -> None:
         timer, self._timer = self._timer, None
@@ -333,6 +333,9 @@ class VelodyneSource(LidarSource):
     def summary(self) -> str:
         host, port = self.address
         return f"{super().summary()}; packets {self.packets} on {host}:{port}"
+
+    def _poll_tick(self) -> None:
+        self.poll()
 
     def poll(self) -> int:
         """Read every packet waiting (non-blocking); deliver the revolutions completed. Packets read."""
