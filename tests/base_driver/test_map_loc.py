@@ -205,3 +205,39 @@ def test_a_filter_that_drifted_while_confident_is_relocked() -> None:
     x, y, _ = node.ekf.pose
     assert abs(x) < 0.005 and abs(y) < 0.005
     assert "relocks 1" in node.health().summary
+
+
+def test_a_filter_drifting_on_is_relocked_and_its_speed_distrusted() -> None:
+    """A wheel spinning on while the chair stands: the filter drifts at 0.3 m/s, each fix 1.5 cm further
+    off than the last. The fixes agree up to that steady drift: the filter is relocked (a constant
+    offset rule never fires while the drift lasts) and the wheel speeds are held as slipping."""
+    home = (0.0, 0.0, math.pi / 2)
+    h, _world, node = _rig(home, home)
+    h.run_for(0.5)
+    worst = 0.0
+    for _ in range(100):  # 1 s of drift
+        node.ekf.x[0] += 0.003
+        node.ekf.P[:3, :3] = np.diag([1e-6, 1e-6, 1e-7])
+        h.run_for(0.01)
+        worst = max(worst, abs(node.ekf.pose[0]))
+    assert node.ekf.relocks >= 2
+    assert worst < 0.12, worst  # without the relock: 0.3 m
+    assert node.ekf.slip_events >= 1
+    h.run_for(0.5)
+    x, y, _ = node.ekf.pose
+    assert abs(x) < 0.005 and abs(y) < 0.005
+
+
+@pytest.mark.slow
+def test_a_2m_dash_at_full_acceleration_ends_on_the_map() -> None:
+    """Issue 7's figure (``esther bench base``): a 2 m dash planned at the measured limits, the tyres
+    slipping, over several seeds: with the LiDAR on the hall map the chair ends within 3 cm of the
+    truth (wheels and IMU alone: reported, not gated; a steadily spinning wheel escapes the
+    acceleration test)."""
+    from esther_stack.commands import base as bench
+
+    out = bench._reach_times(())
+    print({k: v for k, v in out.items() if k.startswith("dash")})
+    assert out["dash_2m_full_accel_slip_samples_min"] > 100
+    assert out["dash_2m_localization_error_final_max_m"] <= 0.03
+    assert out["dash_2m_localization_error_max_m"] <= 0.2

@@ -71,6 +71,10 @@ class EkfParams:
     lidar_gate_chi2: float = 16.3  # 3 degrees of freedom, 99.9%
     # Absolute pose fixes (map-based LiDAR localization): 3 degrees of freedom, 99.99%.
     pose_fix_gate_chi2: float = 21.1
+    # A relock (the map said the filter drifted while confident) is a slip the acceleration test
+    # missed (a wheel spinning steadily): wheel speeds are refused this long after it, so that the
+    # speed rides on the IMU and the next fixes; about ten scans.
+    relock_slip_hold_s: float = 0.5
 
 
 class BaseEkf:
@@ -229,14 +233,17 @@ class BaseEkf:
                 self.lidar_updates += 1
         self.clone()
 
-    def pose_fix(self, t: float, x: float, y: float, yaw: float, R: np.ndarray, *, relock: bool = False) -> bool:
+    def pose_fix(self, t: float, x: float, y: float, yaw: float, R: np.ndarray, *, relock: bool = False,
+                 drift_mps: float = 0.0) -> bool:
         """Fuse an absolute pose (map-based LiDAR localization) with its covariance ``R`` (3x3).
 
         Chi-square gated against the filter's prediction: a fix the filter cannot have produced
         (a registration to the wrong wall, a wrong initial pose) is refused, counted, not fused.
         ``relock``: the caller has seen the map agree with itself against the filter for a while
         (the filter drifted while confident, e.g. through a slip): the filter's pose covariance is
-        grown by the innovation so the fix is fused as what it is, not gated.
+        grown by the innovation so the fix is fused as what it is, not gated; its speed's variance by
+        ``drift_mps`` squared (the rate at which the filter was drifting away from the map, along the
+        heading), and the wheel speeds are held as slipping for ``relock_slip_hold_s``.
         """
         self.predict(t)
         H = np.zeros((3, N))
@@ -247,7 +254,11 @@ class BaseEkf:
         innov[2] = wrap(float(innov[2]))
         if relock:
             self.P[:3, :3] += np.outer(innov, innov) + np.diag(np.square(innov))
+            self.P[IV, IV] += drift_mps**2
             self.relocks += 1
+            if t > self.slip_until:
+                self.slip_events += 1
+            self.slip_until = max(self.slip_until, t + self.p.relock_slip_hold_s)
         S = H @ self.P @ H.T + R
         self.last_fix_chi2 = float(innov @ np.linalg.solve(S, innov))
         if not relock and self.last_fix_chi2 > self.p.pose_fix_gate_chi2:

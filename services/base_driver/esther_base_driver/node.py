@@ -87,13 +87,16 @@ class LidarSettings(BaseModel):
     localization_points: int = Field(default=600, ge=50)
     # A scan older than this on arrival is not registered (its deskew would extrapolate too far).
     localization_max_age_ms: float = Field(default=200.0, gt=0.0)
-    # This many gated-out fixes in a row that agree with one another to within these spreads mean
-    # the filter drifted while confident (a slip): the last is fused with the filter's covariance
-    # grown to match. 0: never. A wrong initial pose far off never gets here: its scans do not
-    # fit the map at all.
+    # This many gated-out fixes in a row that agree with one another to within these spreads, up to a
+    # steady drift of the filter no faster than these rates (a wheel slipping on: ~1 m/s at most),
+    # mean the filter drifted while confident (a slip): the last is fused with the filter's
+    # covariance grown to match. 0: never. A wrong initial pose far off never gets here: its scans
+    # do not fit the map at all.
     localization_relock_scans: int = Field(default=5, ge=0)
     localization_relock_spread_m: float = Field(default=0.02, gt=0.0)
     localization_relock_spread_rad: float = Field(default=0.01, gt=0.0)
+    localization_relock_drift_mps: float = Field(default=1.0, gt=0.0)
+    localization_relock_drift_radps: float = Field(default=1.0, gt=0.0)
 
 
 class BaseDriverSettings(ServiceSettings):
@@ -212,7 +215,8 @@ class BaseDriverNode(Node):
         self._refs: deque[tuple[float, float, float]] = deque(maxlen=512)
         self.lidar_odom = None
         self.map_loc: MapLocalizer | None = None
-        self._gated: list[tuple[float, float, float]] = []  # gated-out fixes minus the filter's pose
+        # Gated-out fixes minus the filter's pose, with their times.
+        self._gated: list[tuple[float, float, float, float]] = []
         if ls.enabled and ls.localization:
             self.map_loc = MapLocalizer(Footprints.from_map(load_hall_map(ls.map_file)), ls.mount_xyz, ls.mount_yaw,
                                         MapLocParams(max_points=ls.localization_points))
@@ -411,16 +415,34 @@ class BaseDriverNode(Node):
         # Fixes that fit the map well, agree with one another (after the odometry's motion
         # between them) and all disagree with the filter: the filter is what drifted.
         pose = self.ekf.pose
-        self._gated.append((fix.x - pose[0], fix.y - pose[1], math.remainder(fix.yaw - pose[2], 2 * math.pi)))
+        self._gated.append((t, fix.x - pose[0], fix.y - pose[1], math.remainder(fix.yaw - pose[2], 2 * math.pi)))
         n = self.st.lidar.localization_relock_scans
         if n and len(self._gated) >= n:
             d = np.array(self._gated[-n:])
-            if (np.ptp(d[:, :2], axis=0).max() <= self.st.lidar.localization_relock_spread_m
-                    and np.ptp(d[:, 2]) <= self.st.lidar.localization_relock_spread_rad):
-                self.ekf.pose_fix(t, fix.x, fix.y, fix.yaw, fix.covariance, relock=True)
+            rate = self._innovation_rate(d)
+            if rate is not None:
+                yaw = pose[2]
+                self.ekf.pose_fix(t, fix.x, fix.y, fix.yaw, fix.covariance, relock=True,
+                                  drift_mps=float(rate[0] * math.cos(yaw) + rate[1] * math.sin(yaw)))
                 self.ctx.log.warning("map localization relocked: the filter was %.1f cm off",
-                                     100 * math.hypot(d[-1, 0], d[-1, 1]))
+                                     100 * math.hypot(d[-1, 1], d[-1, 2]))
                 self._gated = []
+
+    def _innovation_rate(self, d: np.ndarray) -> np.ndarray | None:
+        """Rows (t, dx, dy, dyaw) of consecutive gated-out fixes: if they agree with one another up to a
+        steady drift of the filter, that drift's rate (d/dt of dx, dy, dyaw); else None. A filter still
+        drifting (a wheel spinning on while the chair stands) moves every innovation on by its drift:
+        a line in time fits them to within the spreads, at a rate no faster than a slipping chair's."""
+        ls = self.st.lidar
+        t = d[:, 0] - d[-1, 0]
+        A = np.column_stack([np.ones_like(t), t])
+        coef, *_ = np.linalg.lstsq(A, d[:, 1:], rcond=None)
+        resid = d[:, 1:] - A @ coef
+        ok = (np.ptp(resid[:, :2], axis=0).max() <= ls.localization_relock_spread_m
+              and np.ptp(resid[:, 2]) <= ls.localization_relock_spread_rad
+              and math.hypot(coef[1, 0], coef[1, 1]) <= ls.localization_relock_drift_mps
+              and abs(coef[1, 2]) <= ls.localization_relock_drift_radps)
+        return np.asarray(coef[1], dtype=float) if ok else None
 
     def on_planner_alive(self, key: str, alive: bool) -> None:
         """No strategizer left (its process, or the bus, lost): leave autonomy; a new request is needed."""

@@ -109,17 +109,22 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
     from esther_sim.sensors import ChairWithSensors
     from esther_stack.harness import Harness
 
+    class WorldSettings(ServiceSettings):
+        with_lidar: bool = False
+
     class World(Node):
         service: ClassVar[str] = "bench_chair"
-        settings_model = ServiceSettings
+        settings_model = WorldSettings
 
         def start(self) -> None:
             k = self.ctx.keys
             self.plant = ChairPlant(None, self.ctx.rng, t=self.ctx.clock.now())
-            self.sensors = ChairWithSensors(self.plant, self.ctx.rng, with_lidar=False)
+            self.sensors = ChairWithSensors(self.plant, self.ctx.rng,
+                                            with_lidar=bool(getattr(self.settings, "with_lidar", False)))
             self.pubs: dict[type[s.Message], Publisher[Any]] = {
                 s.EncoderSample: self.ctx.bus.publisher(k.sim_chair_encoders),
-                s.ImuSample: self.ctx.bus.publisher(k.sim_chair_imu)}
+                s.ImuSample: self.ctx.bus.publisher(k.sim_chair_imu),
+                s.LidarScan: self.ctx.bus.publisher(k.sim_lidar)}
             self.ctx.bus.subscribe(k.sim_chair_motor, lambda m, _k: self.plant.command_msg(m))
             self.trace: list[tuple[float, float, float, float, bool]] = []
             self.ctx.scheduler.call_every(0.0025, self.tick)
@@ -130,10 +135,10 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
             st = self.plant.state
             self.trace.append((st.t, st.x, st.y, st.v, any(st.slipping)))
 
-    def run(d: float, settings: BaseDriverSettings) -> tuple[list[tuple[float, float, float, float, bool]],
-                                                           list[s.BaseState], float]:
-        h = Harness(seed=11)
-        world = h.add(World)
+    def run(d: float, settings: BaseDriverSettings, seed: int = 11, with_lidar: bool = False
+            ) -> tuple[list[tuple[float, float, float, float, bool]], list[s.BaseState], float]:
+        h = Harness(seed=seed)
+        world = h.add(World, WorldSettings(with_lidar=with_lidar))
         h.add(BaseDriverNode, settings)
         bus = h.bus("bench")
         k = h.nodes[0].ctx.keys
@@ -164,7 +169,7 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
 
     out: dict[str, Any] = {}
     for d in distances:
-        trace, states, t0 = run(d, BaseDriverSettings(link=SimMcuSettings()))
+        trace, states, t0 = run(d, BaseDriverSettings(link=SimMcuSettings(), lidar={"enabled": False}))
         arrive = None
         for t, x, y, v, _ in trace:
             if t < t0:
@@ -179,14 +184,33 @@ def _reach_times(distances: tuple[float, ...]) -> dict[str, Any]:
         out[f"reach_{d:g}m_over_bang_bang"] = (arrive / t_min) if arrive else None
         out[f"bang_bang_{d:g}m_s"] = t_min
         out[f"slip_samples_{d:g}m"] = sum(1 for *_, sl in trace if sl)
-    # The localization figure: a 2 m dash planned at the full measured limits, so the tyres slip.
-    full = BaseDriverSettings(link=SimMcuSettings(), accel_mps2=CHAIR.accel_mps2, decel_mps2=CHAIR.decel_mps2)
-    trace, states, _ = run(2.0, full)
-    worst, final = errors(trace, states)
-    out["dash_2m_full_accel_slip_samples"] = sum(1 for *_, sl in trace if sl)
-    out["dash_2m_localization_error_max_m"] = worst
-    out["dash_2m_localization_error_final_m"] = final
+    # The localization figure: a 2 m dash planned at the full measured limits, so the tyres slip; over
+    # several seeds (the slip differs run to run), with the LiDAR on the hall map (the driver's default,
+    # as in the simulated court) and with wheels and IMU alone.
+    for lidar in (True, False):
+        full = BaseDriverSettings(link=SimMcuSettings(), accel_mps2=CHAIR.accel_mps2, decel_mps2=CHAIR.decel_mps2,
+                                  lidar={"enabled": lidar})
+        finals, worsts, slips = [], [], []
+        for seed in DASH_SEEDS:
+            trace, states, _ = run(2.0, full, seed=seed, with_lidar=lidar)
+            worst, final = errors(trace, states)
+            finals.append(final)
+            worsts.append(worst)
+            slips.append(sum(1 for *_, sl in trace if sl))
+        tag = "dash_2m" if lidar else "dash_2m_no_lidar"
+        out[f"{tag}_runs"] = len(DASH_SEEDS)
+        out[f"{tag}_full_accel_slip_samples_min"] = min(slips)
+        out[f"{tag}_localization_error_max_m"] = max(worsts)
+        out[f"{tag}_localization_error_final_max_m"] = max(finals)
+        out[f"{tag}_localization_error_final_median_m"] = float(sorted(finals)[len(finals) // 2])
+        out[f"{tag}_localization_error_final_by_seed_m"] = {str(k): round(v, 4) for k, v in zip(DASH_SEEDS, finals,
+                                                                                                 strict=True)}
+        out[f"{tag}_localization_error_max_by_seed_m"] = {str(k): round(v, 4) for k, v in zip(DASH_SEEDS, worsts,
+                                                                                               strict=True)}
     return out
+
+
+DASH_SEEDS = (11, 12, 13, 14, 15)
 
 
 def _watchdog_over_pty() -> float:
