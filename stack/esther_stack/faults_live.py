@@ -888,7 +888,7 @@ def serial_cut(folder: Path | None = None, cut_s: float = 2.0) -> FaultResult:
         switch.port = p
 
     plug()
-    settings = {"bus": {"connect": [endpoint]}, "use_sim_imu": False, "lidar": {"enabled": False},
+    settings = {"bus": {"connect": [endpoint]}, "imu": {"enabled": False}, "lidar": {"enabled": False},
                 "link": {"type": "serial", "port": str(link_path)}, "link_retry_s": 0.5}
     sched = ThreadScheduler(name="observer")
     bus = None

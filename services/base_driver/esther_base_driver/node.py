@@ -12,6 +12,14 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from esther_base_driver.imu_source import (
+    ImuError,
+    ImuSource,
+    SimImuSettings,
+    SimImuSource,
+    Zed2ImuSource,
+    Zed2Settings,
+)
 from esther_base_driver.lidar_source import (
     LidarError,
     LidarSource,
@@ -47,6 +55,21 @@ from esther_shared.robot import CHAIR
 
 LinkSettings = Annotated[SerialLinkSettings | SimMcuSettings, Field(discriminator="type")]
 LidarSourceSettings = Annotated[SimLidarSettings | VelodyneSettings, Field(discriminator="type")]
+ImuSourceSettings = Annotated[SimImuSettings | Zed2Settings, Field(discriminator="type")]
+
+
+class ImuSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    # Off: the filter runs on wheels (and LiDAR) alone (a bench with no IMU).
+    enabled: bool = True
+    # Where the samples come from: the simulated world's IMU on the bus (sim), or a real ZED2's
+    # sensor module over USB HID (zed2: device_path, mount_axes, ...; see imu_source.py).
+    source: ImuSourceSettings = Field(default_factory=SimImuSettings)
+    # No sample for this long is reported (health degraded, `imu_silent` in the state's faults):
+    # 40 samples at 400 Hz, beyond a busy node's stall; a USB re-enumeration shows. The driver keeps
+    # running on wheels and LiDAR meanwhile.
+    silence_timeout_ms: float = Field(default=100.0, gt=0.0)
 
 
 class LidarSettings(BaseModel):
@@ -144,8 +167,7 @@ class BaseDriverSettings(ServiceSettings):
     # A CourtMap YAML/JSON, or a hall map (the simulator's services/sim/esther_sim/maps/*.yaml format).
     court_map_file: Path | None = Field(default=None, description="court map or hall map; defaults if unset")
     lidar: LidarSettings = Field(default_factory=LidarSettings)
-    # The IMU of the simulated court arrives on the bus (keys.sim_chair_imu).
-    use_sim_imu: bool = True
+    imu: ImuSettings = Field(default_factory=ImuSettings)
     # An IMU sample beyond a MEMS IMU's full scale (+-2000 deg/s, +-16 g) or stamped ahead of the
     # court clock is corrupt: fused, it would blow the filter up or stop it accepting anything else.
     imu_max_gyro_rps: float = Field(default=35.0, gt=0.0)
@@ -207,6 +229,7 @@ class BaseDriverNode(Node):
         self.link: McuLink | None = None
         self.rejected_goals = 0
         self.imu_refused = 0  # samples out of the sensor's range or from the future
+        self.imu_fused = 0  # samples the filter took
         # Measurements waiting for their turn (fusion_lag_ms), in stamp order: (t, seq, kind, data).
         self._pending: list[tuple[float, int, str, tuple[Any, ...]]] = []
         self._pending_seq = itertools.count()
@@ -231,6 +254,8 @@ class BaseDriverNode(Node):
         self.blocked = False
         self.lidar_source: LidarSource | None = None
         self.lidar_error = ""
+        self.imu_source: ImuSource | None = None
+        self.imu_error = ""
 
         self.pub_cmd = ctx.bus.publisher(k.base_command)
         self.pub_state = ctx.bus.publisher(k.base_state)
@@ -243,8 +268,8 @@ class BaseDriverNode(Node):
         # driver loses the router (every remote token goes with the session's router).
         self.planners: set[str] = set()
         ctx.bus.watch_alive(f"{k.root}/alive/strategizer/*", self.on_planner_alive)
-        if st.use_sim_imu:
-            ctx.bus.subscribe(k.sim_chair_imu, self.on_imu)
+        if st.imu.enabled:
+            self._connect_imu()
         if st.lidar.enabled:
             self._connect_lidar()
         self._connect()
@@ -293,6 +318,34 @@ class BaseDriverNode(Node):
             return True
         return self.lidar_source.silent_for(now) * 1e3 > self.st.lidar.silence_timeout_ms
 
+    def _make_imu_source(self) -> ImuSource:
+        src = self.st.imu.source
+        ctx = self.ctx
+        if isinstance(src, Zed2Settings):
+            return Zed2ImuSource(src, self.on_imu, ctx.scheduler, ctx.clock, ctx.log)
+        return SimImuSource(self.on_imu, ctx.clock, ctx.bus, ctx.keys)
+
+    def _connect_imu(self) -> None:
+        """Open the IMU source; retried every ``link_retry_s`` (no device yet). A device lost once
+        open is reopened by the source itself."""
+        source = self._make_imu_source()
+        try:
+            source.connect()
+        except ImuError as exc:
+            self.imu_error = str(exc)
+            self.ctx.log.error("imu: %s (retrying every %.1f s)", exc, self.st.link_retry_s)
+            self.ctx.scheduler.call_later(self.st.link_retry_s, self._connect_imu)
+            return
+        self.imu_source = source
+        self.imu_error = ""
+
+    def _imu_silent(self, now: float) -> bool:
+        if not self.st.imu.enabled:
+            return False
+        if self.imu_source is None:
+            return True
+        return self.imu_source.silent_for(now) * 1e3 > self.st.imu.silence_timeout_ms
+
     def _connect(self) -> None:
         link = self._make_link()
         try:
@@ -334,6 +387,7 @@ class BaseDriverNode(Node):
             if kind == "imu":
                 gyro_z, accel_x = data
                 self.ekf.imu(t, gyro_z, accel_x)
+                self.imu_fused += 1
             elif kind == "wheels":
                 v, omega = data
                 self.ekf.wheels(t, v, omega, CHAIR.track_m)
@@ -352,7 +406,8 @@ class BaseDriverNode(Node):
         x, _ = self._predicted(now)
         return float(x[0]), float(x[1]), float(x[2])
 
-    def on_imu(self, msg: s.ImuSample, key: str) -> None:
+    def on_imu(self, msg: s.ImuSample) -> None:
+        """A sample from the IMU source (base frame, host clock), on the node's scheduler."""
         st = self.st
         if ((msg.stamp - self.ctx.clock.now()) * 1e3 > st.imu_max_lead_ms
                 or max(abs(v) for v in msg.gyro) > st.imu_max_gyro_rps
@@ -694,6 +749,8 @@ class BaseDriverNode(Node):
             faults.append("path_blocked")
         if self._lidar_silent(now):
             faults.append("lidar_silent")
+        if self._imu_silent(now):
+            faults.append("imu_silent")
         vals = [float(v) for v in x[:5]]
         if not self._check_localization(now, x, P3):
             return
@@ -729,6 +786,16 @@ class BaseDriverNode(Node):
                 last_error = last_error or self.lidar_error or f"no LiDAR scan for {quiet}"
                 if level == s.HealthLevel.OK:
                     level = s.HealthLevel.DEGRADED
+        if self.st.imu.enabled:
+            isrc = self.imu_source
+            summary += f"; {isrc.brief()}" if isrc is not None else "; imu: not open"
+            if self._imu_silent(now):
+                quiet = f"{isrc.silent_for(now):.1f} s" if isrc is not None else "not open"
+                summary += f" (no sample: {quiet})"
+                last_error = (last_error or self.imu_error or (isrc.last_error if isrc is not None else "")
+                              or f"no IMU sample for {quiet}")
+                if level == s.HealthLevel.OK:
+                    level = s.HealthLevel.DEGRADED
         if not self._link_alive(now):
             level = s.HealthLevel.ERROR
         return h.model_copy(update={"level": level, "summary": summary[:200],
@@ -745,3 +812,6 @@ class BaseDriverNode(Node):
         if self.lidar_source is not None:
             self.lidar_source.close()
             self.lidar_source = None
+        if self.imu_source is not None:
+            self.imu_source.close()
+            self.imu_source = None
