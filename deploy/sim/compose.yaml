@@ -17,6 +17,11 @@ x-service: &service
   depends_on:
     router:
       condition: service_healthy
+  # Each health check is a Python process that opens a zenoh session (~0.4 s of CPU): twelve
+  # containers checked every 10 s (the image's default) took a fifth of this 2-core machine. The
+  # router keeps 10 s, since every other container waits for it to be healthy.
+  healthcheck:
+    interval: 30s
 
 services:
   router:

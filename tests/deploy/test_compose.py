@@ -98,8 +98,8 @@ def test_simulated_match_in_containers() -> None:
                 if not ps.lstrip().startswith("[") else json.loads(ps)
             return {r["Service"]: r.get("Health", "") for r in rows}
 
-        # Health checks run every 10 s: give every container a few rounds to report.
-        assert wait_for(lambda: len(h := health()) == 12 and set(h.values()) == {"healthy"}, 90.0, every_s=5.0), (
+        # Health checks run every 30 s (deploy/sim/compose.yaml): give every container a few rounds.
+        assert wait_for(lambda: len(h := health()) == 12 and set(h.values()) == {"healthy"}, 150.0, every_s=5.0), (
             {k: v for k, v in health().items() if v != "healthy"})
     finally:
         subprocess.run([*compose, "down", "--timeout", "10"], env=env, capture_output=True, check=False, cwd=ROOT)
