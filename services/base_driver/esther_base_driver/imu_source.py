@@ -241,9 +241,9 @@ class Zed2Settings(BaseModel):
     # crystals' drift (tens of ppm: ~0.1 ms over 2 s) does not bias the minimum.
     clock_window_s: float = Field(default=2.0, gt=0.0)
     # The base frame's x, y, z (forward, left, up) as the IMU's signed axes. Default: the identity,
-    # the chair's mount puts the camera's sensor module with its x forward, y left and z up (check
-    # it on the chair: standing, the accelerometer reads +g on z; turning left, the gyro's z is
-    # positive). A camera mounted otherwise gives its axes here, e.g. ("+z", "-x", "-y").
+    # the module's axes taken as the chair's (x forward, y left, z up), as the simulated IMU is
+    # mounted; not yet checked on the chair's camera (standing, the accelerometer must read +g on z;
+    # turning left, the gyro's z is positive). Another mount gives its axes, e.g. ("+z", "-x", "-y").
     mount_axes: tuple[str, str, str] = ("+x", "+y", "+z")
     # A vanished device (unplugged, reset) is reopened after this, doubling up to the maximum: a
     # USB re-enumeration takes ~0.5-2 s; 5 s keeps a dead port from filling the log.

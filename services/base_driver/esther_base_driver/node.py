@@ -67,9 +67,9 @@ class ImuSettings(BaseModel):
     # sensor module over USB HID (zed2: device_path, mount_axes, ...; see imu_source.py).
     source: ImuSourceSettings = Field(default_factory=SimImuSettings)
     # No sample for this long is reported (health degraded, `imu_silent` in the state's faults):
-    # 40 samples at 400 Hz, beyond a busy node's stall; a USB re-enumeration shows. The driver keeps
-    # running on wheels and LiDAR meanwhile.
-    silence_timeout_ms: float = Field(default=100.0, gt=0.0)
+    # 100 samples at 400 Hz, beyond the real-time simulated match's 5-100 ms bus bursts and a busy
+    # node's stall; an unplugged camera shows at once. The driver keeps running on wheels and LiDAR.
+    silence_timeout_ms: float = Field(default=250.0, gt=0.0)
 
 
 class LidarSettings(BaseModel):
