@@ -239,3 +239,36 @@ def test_a_rigs_constant_bias_is_learned_and_removed() -> None:
     ta, tb = on.state_at(0.9), off_.state_at(0.9)
     assert ta is not None and tb is not None
     assert abs(ta[1].x[1] - truth_y) < abs(tb[1].x[1] - truth_y)
+
+
+def test_anchoring_replaces_the_start_spin_prior_by_the_population() -> None:
+    """In information form: a start prior N(0, s0^2) across the path becomes N(mean, std^2), the
+    rifle spin is held near zero along the heading now known, and nothing else moves."""
+    from esther_fusion.bounce_learn import across_axis
+    from esther_fusion.ekf import Gaussian
+    from esther_fusion.tracker import TrackerConfig, anchor_spin
+
+    cfg = TrackerConfig(spin_prior=(170.0, 20.0))
+    x = np.zeros(9)
+    x[3:6] = [-4.0, -1.0, 3.0]
+    a = across_axis(x[3:6])
+    h = np.array([a[1], -a[0], 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    P = np.eye(9) * 0.01
+    # the start prior, on axes 25 degrees off the heading now known
+    c, s = np.cos(np.radians(25.0)), np.sin(np.radians(25.0))
+    a0, h0 = c * a + s * h, c * h - s * a
+    P[6:9, 6:9] = (cfg.init_spin_std_radps**2 * np.outer(a0, a0) + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
+                   + 60.0**2 * np.outer(h0, h0))
+    g = anchor_spin(Gaussian(x, P), cfg)
+    assert float(a @ g.x[6:9]) == pytest.approx(170.0, rel=0.1)
+    assert abs(float(h @ g.x[6:9])) < 0.2 * cfg.init_rifle_spin_std_radps * 170.0 / 20.0
+    assert np.sqrt(float(a @ g.P[6:9, 6:9] @ a)) < 21.0
+    assert np.sqrt(float(h @ g.P[6:9, 6:9] @ h)) < cfg.init_rifle_spin_std_radps
+    assert np.allclose(g.x[:6], x[:6]) and np.allclose(g.P[:6, :6], P[:6, :6])
+    # without the rotation the across part is exact: N(0, s0^2) -> N(170, 20^2)
+    P[6:9, 6:9] = (cfg.init_spin_std_radps**2 * np.outer(a, a) + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
+                   + cfg.init_rifle_spin_std_radps**2 * np.outer(h, h))
+    g = anchor_spin(Gaussian(x, P), cfg)
+    assert float(a @ g.x[6:9]) == pytest.approx(170.0, abs=1e-6)
+    assert float(a @ g.P[6:9, 6:9] @ a) == pytest.approx(400.0, rel=1e-6)

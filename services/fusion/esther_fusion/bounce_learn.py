@@ -53,6 +53,13 @@ class BounceLearnConfig:
     min_sensitivity_mps: float = 0.5
     outlier_sigma: float = 4.0
     max_gap_s: float = 0.5  # from the last fix before the bounce to the bounce
+    # The spin across the path, measured at each gripping bounce (the floor turns it into speed) and
+    # learned as this session's population: a launcher's or a feeder's spin repeats ball to ball,
+    # and before the bounce the lift barely tells it (C_L = S / (1 + 2 S) flattens out past S ~ 0.5).
+    spin_learning: bool = True
+    spin_min_flights: int = 3  # flights measured before the population is used
+    # The spread a population never goes below, rad/s: a launcher's own is ~2 rev/s (12.6 rad/s).
+    spin_min_std_radps: float = 15.0
 
 
 @dataclass
@@ -155,6 +162,113 @@ class BounceLearner:
                 f"from {self.measured} bounces ({self.rejected} rejected)")
 
 
+@dataclass
+class SpinBelief:
+    """This session's spin across the path, from the bounces measured so far (rad/s, + topspin)."""
+
+    prior_std: float
+    min_flights: int
+    min_std: float
+    outlier_sigma: float
+    values: list[float] = field(default_factory=list)
+    rejected: int = 0
+
+    def mean(self) -> float:
+        return float(np.median(self.values)) if self.values else 0.0
+
+    def std(self) -> float:
+        if not self.values:
+            return self.prior_std
+        m = self.mean()
+        mad = 1.4826 * float(np.median(np.abs(np.array(self.values) - m)))
+        return max(mad, self.min_std) * math.sqrt(1.0 + 1.0 / len(self.values))
+
+    def prior(self) -> tuple[float, float] | None:
+        """(mean, std) once enough flights agree and the population is narrower than the start prior."""
+        if len(self.values) < self.min_flights:
+            return None
+        sd = self.std()
+        return (self.mean(), sd) if sd < self.prior_std else None
+
+    def add(self, v: float) -> bool:
+        if len(self.values) >= self.min_flights and abs(v - self.mean()) > self.outlier_sigma * self.std():
+            self.rejected += 1
+            return False
+        self.values.append(v)
+        return True
+
+    def short(self) -> str:
+        return f"spin {self.mean():.0f}/{self.std():.0f} n{len(self.values)}-{self.rejected}"
+
+
+def across_axis(v: F64) -> F64:
+    """The horizontal axis across the path (z x heading): positive spin about it is topspin."""
+    n = math.hypot(float(v[0]), float(v[1]))
+    if n < 1e-6:
+        return np.array([0.0, 1.0, 0.0])
+    return np.array([-float(v[1]) / n, float(v[0]) / n, 0.0])
+
+
+def _bounce_ends(pre: tuple[float, F64], post: tuple[float, F64], model: BallModel,
+                 cfg: BounceLearnConfig) -> tuple[F64, F64] | None:
+    """The state just before the bounce (``pre`` carried forward) and the velocity just after it
+    (``post`` carried back to the same instant), by the estimator's own flight model."""
+    (t_pre, x_pre), (t_post, x_post) = pre, post
+    got = to_ground(x_pre, model, max_s=cfg.max_gap_s)
+    if got is None:
+        return None
+    tau, x_minus = got
+    back = t_post - (t_pre + tau)
+    if back <= 0.0:
+        return None
+    n = max(1, math.ceil(back / 0.005))
+    x = np.asarray(x_post, dtype=float)
+    for _ in range(n):
+        x, _ = midpoint(x, -back / n, model, with_jacobian=False)
+    return x_minus, x[3:6]
+
+
+def measure_spin(pre: tuple[float, F64], post: tuple[float, F64], model: BallModel,
+                 cfg: BounceLearnConfig, *, max_radps: float = 600.0) -> float | None:
+    """The spin across the path at the bounce that best maps the flight before onto the flight after.
+
+    The other spin components and the bounce parameters are held at the estimate and the model. A
+    one-dimensional search (grid, then golden section): the impulse model switches between sliding
+    and gripping in it. None if the bounce does not see the spin (it slid throughout: within
+    ``velocity_std_mps`` for 50 rad/s either way) or the ends cannot be found.
+    """
+    ends = _bounce_ends(pre, post, model, cfg)
+    if ends is None:
+        return None
+    x_minus, v_plus = ends
+    a = across_axis(x_minus[3:6])
+    s_now = float(a @ x_minus[6:9])
+
+    def cost(sv: float) -> float:
+        x = x_minus.copy()
+        x[6:9] += (sv - s_now) * a
+        y, _, _ = bounce_map(x, model, with_jacobian=False)
+        r = v_plus - y[3:6]
+        return float(r @ r)
+
+    grid = np.linspace(-max_radps, max_radps, 121)
+    costs = [cost(float(g)) for g in grid]
+    i = int(np.argmin(costs))
+    lo, hi = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
+    gr = (math.sqrt(5.0) - 1.0) / 2.0
+    for _ in range(30):
+        m1, m2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
+        if cost(m1) < cost(m2):
+            hi = m2
+        else:
+            lo = m1
+    best = 0.5 * (lo + hi)
+    c0 = cost(best)
+    if not math.isfinite(c0) or min(cost(best - 50.0), cost(best + 50.0)) - c0 < cfg.velocity_std_mps**2:
+        return None
+    return best
+
+
 def measure_bounce(pre: tuple[float, F64], post: tuple[float, F64], model: BallModel,
                    cfg: BounceLearnConfig, *, prior_std: tuple[float, float, float] | None = None,
                    ) -> tuple[F64, np.ndarray] | None:
@@ -164,20 +278,10 @@ def measure_bounce(pre: tuple[float, F64], post: tuple[float, F64], model: BallM
     configured, broad one: not the learned belief, which would pull every measurement toward itself)
     regularises, weakly, the parameters the bounce barely sees. ``pre`` and ``post``: (time, mean).
     """
-    (t_pre, x_pre), (t_post, x_post) = pre, post
-    got = to_ground(x_pre, model, max_s=cfg.max_gap_s)
-    if got is None:
+    ends = _bounce_ends(pre, post, model, cfg)
+    if ends is None:
         return None
-    tau, x_minus = got
-    t_b = t_pre + tau
-    back = t_post - t_b
-    if back <= 0.0:
-        return None
-    n = max(1, math.ceil(back / 0.005))
-    x = np.asarray(x_post, dtype=float)
-    for _ in range(n):
-        x, _ = midpoint(x, -back / n, model, with_jacobian=False)
-    v_plus = x[3:6]
+    x_minus, v_plus = ends
     p0 = np.array([model.restitution, model.friction, model.grip_share])
     s0 = np.array(prior_std if prior_std is not None else
                   (model.restitution_std, model.friction_std, model.grip_share_std))

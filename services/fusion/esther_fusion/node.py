@@ -178,6 +178,7 @@ class FusionNode(Node):
         summary = (f"{rigs}; fused {k.fused} gated {k.gated} invalid {c.invalid} dup {c.duplicate} old {c.too_old} "
                    f"late {c.late} rig_mismatch {self.rig_mismatch} future {self.future} "
                    f"flights {self.fusion.state.flights} lost {k.tracks_lost} contacts {k.contacts}"
-                   + (f"; {self.fusion.learner.short()}" if self.fusion.learner is not None else ""))
+                   + (f"; {self.fusion.learner.short()}" if self.fusion.learner is not None else "")
+                   + (f"; {self.fusion.spin.short()}" if self.fusion.spin is not None else ""))
         return h.model_copy(update={"summary": summary[:200], "dropped": self.rejected_total(),
                                     "last_error": (h.last_error or self.fusion.last_error)[:500]})

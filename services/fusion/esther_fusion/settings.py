@@ -75,6 +75,10 @@ class TrackSettings(BaseModel):
     self_calibrate: bool = _T.self_calibrate
     self_calibrate_rotation: bool = _T.self_calibrate_rotation
     rig_bias_residual: float = Field(default=_T.rig_bias_residual, ge=0.0, le=1.0)
+    # A learned spin is put on the heading's axes once the heading is known to 0.03 rad (a launcher's
+    # azimuth spreads 1.6 deg), or after 40 fixes (~0.3 s of six rigs) whatever the heading.
+    spin_anchor_heading_std_rad: float = Field(default=_T.spin_anchor_heading_std_rad, gt=0.0, le=0.5)
+    spin_anchor_max_fixes: int = Field(default=_T.spin_anchor_max_fixes, ge=4)
 
     def tracker_config(self) -> TrackerConfig:
         return TrackerConfig(
@@ -87,6 +91,8 @@ class TrackSettings(BaseModel):
             rig_position_std_m=self.rig_position_std_m, rig_rotation_std_rad=self.rig_rotation_std_rad,
             rig_clock_std_s=self.rig_clock_std_s, self_calibrate=self.self_calibrate,
             self_calibrate_rotation=self.self_calibrate_rotation, rig_bias_residual=self.rig_bias_residual,
+            spin_anchor_heading_std_rad=self.spin_anchor_heading_std_rad,
+            spin_anchor_max_fixes=self.spin_anchor_max_fixes,
         )
 
 
@@ -104,11 +110,19 @@ class BounceLearnSettings(BaseModel):
     min_std: tuple[float, float, float] = _B.min_std
     velocity_std_mps: float = Field(default=_B.velocity_std_mps, gt=0.0, le=5.0)
     outlier_sigma: float = Field(default=_B.outlier_sigma, gt=0.0)
+    # The spin across the path, measured at gripping bounces and learned as the session's population
+    # (a launcher's or a feeder's spin repeats; before the bounce the lift barely shows it).
+    spin_learning: bool = _B.spin_learning
+    spin_min_flights: int = Field(default=_B.spin_min_flights, ge=1, le=100)
+    # A launcher's own spread is ~2 rev/s (12.6 rad/s): the population is never narrower than this.
+    spin_min_std_radps: float = Field(default=_B.spin_min_std_radps, gt=0.0, le=500.0)
 
     def config(self) -> BounceLearnConfig:
         return BounceLearnConfig(enabled=self.enabled, after_detections=self.after_detections,
                                  prior_weight=self.prior_weight, min_std=self.min_std,
-                                 velocity_std_mps=self.velocity_std_mps, outlier_sigma=self.outlier_sigma)
+                                 velocity_std_mps=self.velocity_std_mps, outlier_sigma=self.outlier_sigma,
+                                 spin_learning=self.spin_learning, spin_min_flights=self.spin_min_flights,
+                                 spin_min_std_radps=self.spin_min_std_radps)
 
 
 class RigWatchSettings(BaseModel):

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from esther_fusion.bounce_learn import BounceLearnConfig, BounceLearner
+from esther_fusion.bounce_learn import BounceLearnConfig, BounceLearner, SpinBelief, across_axis, measure_spin
 from esther_fusion.dynamics import F64, N_STATE, BallModel
 from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, inv3, predict, rollout, update
 
@@ -72,6 +72,13 @@ class TrackerConfig:
     # better within one flight, so it is off by default.
     self_calibrate_rotation: bool = False
     rig_bias_residual: float = 0.25
+    # This session's spin across the path (mean, std, rad/s), learned from its bounces by the Fusion
+    # (bounce_learn.SpinBelief); None: the start prior alone. The spin prior is put on the heading's
+    # axes (anchor_spin) once the heading is known to this (a launcher's azimuth spreads 1.6 deg), or
+    # after this many fixes.
+    spin_prior: tuple[float, float] | None = None
+    spin_anchor_heading_std_rad: float = 0.03
+    spin_anchor_max_fixes: int = 40
 
 
 @dataclass
@@ -100,10 +107,12 @@ class Track:
     # what the bounce learner measures the bounce from.
     pre_bounce: tuple[float, F64] | None = None
     after_bounce: int = 0
+    spin_anchored: bool = False  # the spin prior is on the known heading's axes (anchor_spin)
 
     def copy(self) -> Track:
         return Track(Gaussian(self.g.x.copy(), self.g.P.copy()), self.t, self.flight_id, self.detections,
-                     self.bounced, self.last_fused, self.rejects_in_row, self.pre_bounce, self.after_bounce)
+                     self.bounced, self.last_fused, self.rejects_in_row, self.pre_bounce, self.after_bounce,
+                     self.spin_anchored)
 
 
 @dataclass
@@ -177,14 +186,19 @@ def fit_start(fixes: list[Fix], model: BallModel, cfg: TrackerConfig) -> tuple[G
     x[:6] = sol
     P = np.zeros((N_STATE, N_STATE))
     P[:6, :6] = cov * cfg.init_pos_inflate
-    # Spin prior in the flight's horizontal frame: heading h, across = z x h, vertical z.
-    h = np.array([sol[3], sol[4], 0.0])
-    h = h / float(np.linalg.norm(h)) if float(np.linalg.norm(h)) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    # Spin prior in the flight's horizontal frame: heading h, across = z x h, vertical z. The heading
+    # comes from a short noisy arc (a stereo rig's depth error lies along it): an across axis off by
+    # d_theta moves an across spin w by w d_theta along h, so the rifle variance takes that share.
+    vh = np.array([sol[3], sol[4], 0.0])
+    speed_h = float(np.linalg.norm(vh))
+    h = vh / speed_h if speed_h > 1e-6 else np.array([1.0, 0.0, 0.0])
     up = np.array([0.0, 0.0, 1.0])
     across = np.cross(up, h)
+    var_heading = float(across[:2] @ cov[3:5, 3:5] @ across[:2]) * cfg.init_pos_inflate / max(speed_h, 1.0) ** 2
+    rifle_var = cfg.init_rifle_spin_std_radps**2 + cfg.init_spin_std_radps**2 * min(var_heading, 1.0)
     P[6:, 6:] = (cfg.init_spin_std_radps**2 * np.outer(across, across)
                  + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
-                 + cfg.init_rifle_spin_std_radps**2 * np.outer(h, h))
+                 + rifle_var * np.outer(h, h))
     return Gaussian(x, P), chi2 / dof
 
 
@@ -241,6 +255,50 @@ def _learn_bias(state: TrackState, fix: Fix, prior: Gaussian, clock: F64, cfg: T
     state.rig_bias[fix.rig_id] = (N0 + AtW @ A, s0 + AtW @ y)
 
 
+def _scalar_update(g: Gaussian, h: F64, z: float, r: float) -> Gaussian:
+    """One linear pseudo-measurement z = h . w of the spin, variance r."""
+    Ph = g.P[:, 6:9] @ h  # P H^T
+    K = Ph / (float(h @ Ph[6:9]) + r)
+    P = g.P - np.outer(K, Ph)
+    return Gaussian(g.x + K * (z - float(h @ g.x[6:9])), 0.5 * (P + P.T))
+
+
+def anchor_spin(g: Gaussian, cfg: TrackerConfig) -> Gaussian:
+    """Put the spin prior on the axes of the heading as it is now known.
+
+    With a session population (``cfg.spin_prior``) narrower than the start prior, the start prior's
+    across component N(0, s0^2) is replaced by the population's N(mean, std^2): in information form,
+    s0 divided out and the population multiplied in by the pseudo-measurement N(m', s'^2),
+    1/s'^2 = 1/std^2 - 1/s0^2, m' = mean s'^2 / std^2. The start prior's axes come from a short
+    noisy arc, though: with its heading some tens of degrees off, what it calls across holds rifle
+    spin, which the lift never sees, and the update along the true across axis would move the spin
+    along the old one (a 170 rad/s topspin became 100 rad/s of rifle spin, and the bounce threw the
+    ball a metre sideways). So the rifle spin is first held near zero along the current heading, a
+    pseudo-measurement of its own prior. Without a population nothing changes: that rifle variance
+    also covers what the bounce model misses of a flight's lateral kick.
+    """
+    if cfg.spin_prior is None:
+        return g
+    mean, std = cfg.spin_prior
+    s0 = cfg.init_spin_std_radps
+    if std >= s0:
+        return g
+    a = across_axis(g.x[3:6])
+    h = np.array([a[1], -a[0], 0.0])  # the horizontal heading
+    g = _scalar_update(g, h, 0.0, cfg.init_rifle_spin_std_radps**2)
+    r = 1.0 / (1.0 / std**2 - 1.0 / s0**2)
+    return _scalar_update(g, a, mean * r / std**2, r)
+
+
+def _heading_std(g: Gaussian) -> float:
+    vh = g.x[3:5]
+    n = float(np.linalg.norm(vh))
+    if n < 1e-6:
+        return math.inf
+    a = np.array([-vh[1], vh[0]]) / n
+    return math.sqrt(max(float(a @ g.P[3:5, 3:5] @ a), 0.0)) / n
+
+
 def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cfg: TrackerConfig) -> None:
     """Fuse one valid fix into ``state`` (in place). Fixes must come in stamp order."""
     c = state.counters
@@ -277,6 +335,11 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
                 _learn_bias(state, fix, g, clock, cfg)
             tr.g = res.g
             tr.detections += 1
+            if (not tr.spin_anchored and not tr.bounced
+                    and (_heading_std(tr.g) <= cfg.spin_anchor_heading_std_rad
+                         or tr.detections >= cfg.spin_anchor_max_fixes)):
+                tr.g = anchor_spin(tr.g, cfg)
+                tr.spin_anchored = True
             tr.after_bounce += 1 if tr.bounced else 0
             tr.last_fused = fix.stamp
             tr.rejects_in_row = 0
@@ -371,9 +434,11 @@ class Fusion:
         self.model = model or BallModel()
         learn = bounce_learning or BounceLearnConfig()
         self.learner = BounceLearner(learn, self.model) if learn.enabled else None
+        self.cfg = cfg or TrackerConfig()
+        self.spin = (SpinBelief(self.cfg.init_spin_std_radps, learn.spin_min_flights, learn.spin_min_std_radps,
+                                learn.outlier_sigma) if learn.enabled and learn.spin_learning else None)
         self._learned: set[int] = set()
         self.noise = noise or NoiseModel()
-        self.cfg = cfg or TrackerConfig()
         self.limits = limits or Limits()
         self.state = TrackState()
         self.counts = IngestCounters()
@@ -431,6 +496,16 @@ class Fusion:
             return
         self._learned.add(tr.flight_id)
         t_pre, x_pre = tr.pre_bounce
+        sb = self.spin
+        if sb is not None:
+            # A gripping bounce cannot tell the spin from the grip (both set the slip it removes):
+            # the spin takes the difference, and the bounce learner sees the flight with it, so that
+            # a spin the lift hid is not learned as a floor without grip.
+            w = measure_spin((t_pre, x_pre), (tr.t, tr.g.x), self.model, lr.cfg)
+            if w is not None and sb.add(w):
+                self.cfg = replace(self.cfg, spin_prior=sb.prior())
+                a = across_axis(x_pre[3:6])
+                x_pre = x_pre + (w - float(a @ x_pre[6:9])) * np.concatenate([np.zeros(6), a])
         if lr.observe(t_pre, x_pre, tr.t, tr.g.x):
             self.model = lr.model()
 
