@@ -1,7 +1,12 @@
 """The soak: the live match (every service its own process over zenoh) fed balls for M minutes while
 every service's memory and its statistics are sampled; memory growth and rate/latency trends judged.
 
-- memory: each process's VmRSS (``/proc/<pid>/status``) every ``sample_s``;
+- memory: each process's VmRSS (``/proc/<pid>/status``) every ``sample_s``, the soak's own process
+  ("soak": its observer, trial log and sampler) included;
+- CPU: each process's utime + stime (``/proc/<pid>/stat``) and the host's busy time (``/proc/stat``)
+  at the same samples: each one's share (% of one core) in the first and the last quarter, and the
+  rest of the host's ("others": every process outside the soak). Reported, not judged: it says
+  whether a decay is a process's own demand growing or the machine's others taking the cores;
 - rates: each topic's message count from the services' statistics topics, as count/uptime between
   samples (exact, unlike a one-second window); latencies: each input's p50/p99 of its last window.
 
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -31,22 +37,60 @@ from pydantic import BaseModel, Field
 from esther_stack.faults_live import LiveStack, _cfg
 
 
-def rss_kib(pid: int) -> int | None:
-    """VmRSS of a process in KiB, or None if it is gone."""
+def _status_kib(pid: int, fields: tuple[str, ...]) -> dict[str, int] | None:
     try:
         with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
+            got = {k: int(v.split()[0]) for k, _, v in (line.partition(":") for line in f) if k in fields}
     except (OSError, ValueError, IndexError):
         return None
-    return None
+    return got if len(got) == len(fields) else None
+
+
+def rss_kib(pid: int) -> int | None:
+    """VmRSS of a process in KiB, or None if it is gone."""
+    got = _status_kib(pid, ("VmRSS",))
+    return None if got is None else got["VmRSS"]
+
+
+_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float | None:
+    """CPU time (user + system, every thread) a process has used, in seconds; None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            stat = f.read()
+        # after the command's ")" (which may hold spaces): state is field 3, utime 14, stime 15
+        fields = stat[stat.rindex(")") + 2:].split()
+        return (int(fields[11]) + int(fields[12])) * _TICK_S
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def host_cpu_s() -> tuple[float, float] | None:
+    """The host's (busy, elapsed) CPU seconds summed over its cores since boot (``/proc/stat``)."""
+    try:
+        with open("/proc/stat") as f:
+            head = f.readline().split()
+        v = [int(x) for x in head[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError, IndexError):
+        return None
+    total = sum(v)
+    return (total - v[3] - v[4]) * _TICK_S, total * _TICK_S
+
+
+SOAK = "soak"  # the soak's own process (the parent of every service)
+ALL = "all soak processes"
+OTHERS = "others"  # the host's busy time minus every soak process's: what else runs on the machine
+HOST = "host"
 
 
 @dataclass
 class Samples:
     t: list[float] = field(default_factory=list)  # seconds since the stack was up
     rss: dict[str, list[tuple[float, int]]] = field(default_factory=dict)  # service -> (t, KiB)
+    cpu: dict[str, list[tuple[float, float]]] = field(default_factory=dict)  # service -> (t, CPU seconds)
+    host: list[tuple[float, float, float]] = field(default_factory=list)  # (t, busy CPU s, elapsed CPU s)
     # "service|direction|key" -> (t, uptime_s, count, latency_p50_ms, latency_p99_ms)
     topics: dict[str, list[tuple[float, float, int, float | None, float | None]]] = field(default_factory=dict)
     trials: list[tuple[float, int]] = field(default_factory=list)
@@ -69,6 +113,8 @@ class SoakReport(BaseModel):
     trials: int
     success_rate: float | None
     memory: list[Trend]
+    cpu: list[Trend] = Field(default_factory=list, description="% of one core, first and last quarter; not judged")
+    cores: int = Field(default=0, description="the host's CPU count")
     rates: list[Trend]
     latencies: list[Trend]
     problems: list[str]
@@ -109,8 +155,9 @@ def analyse(smp: Samples, warmup_s: float, *, max_growth: float = 0.10, min_rate
         first = _mean([v for t, v in series if a <= t <= q1])
         last = _mean([v for t, v in series if t >= q4])
         ch = last / first - 1.0 if first and last is not None else None
-        memory.append(Trend(name=name, first=first, last=last, change=ch, gated=True,
-                            ok=ch is not None and ch < max_growth))
+        gated = name != SOAK  # the soak's own trial log grows with the trials: reported only
+        memory.append(Trend(name=name, first=first, last=last, change=ch, gated=gated,
+                            ok=not gated or (ch is not None and ch < max_growth)))
     for name, tseries in sorted(smp.topics.items()):
         pts = [(t, up, n) for t, up, n, _, _ in tseries if t >= a]
 
@@ -138,12 +185,63 @@ def analyse(smp: Samples, warmup_s: float, *, max_growth: float = 0.10, min_rate
     return memory, rates, lats
 
 
+def _cpu_rate(series: list[tuple[float, float]], lo: float, hi: float) -> float | None:
+    """CPU seconds per second over the samples in [lo, hi] (a restarted process's reset skipped)."""
+    w = [(t, c) for t, c in series if lo <= t <= hi]
+    if len(w) < 2 or w[-1][0] <= w[0][0]:
+        return None
+    used = sum(c1 - c0 for (_, c0), (_, c1) in itertools.pairwise(w) if c1 >= c0)
+    return used / (w[-1][0] - w[0][0])
+
+
+def analyse_cpu(smp: Samples, warmup_s: float) -> list[Trend]:
+    """Each process's CPU (% of one core), every soak process's together, the others' and the host's:
+    the first quarter after the warm-up and the last (reported only: ``gated`` False)."""
+    span = _quarters(smp.t, warmup_s)
+    if span is None:
+        return []
+    a, q1, q4 = span
+    rows: list[tuple[str, float | None, float | None]] = []
+    for name, series in sorted(smp.cpu.items()):
+        rows.append((name, _cpu_rate(series, a, q1), _cpu_rate(series, q4, math.inf)))
+
+    def total(got: list[float | None]) -> float | None:
+        known = [v for v in got if v is not None]
+        return sum(known) if known and len(known) == len(got) else None
+
+    soak1, soak4 = total([r[1] for r in rows]), total([r[2] for r in rows])
+    rows.append((ALL, soak1, soak4))
+    busy = [(t, b) for t, b, _ in smp.host]
+    host1, host4 = _cpu_rate(busy, a, q1), _cpu_rate(busy, q4, math.inf)
+    if host1 is not None and host4 is not None and soak1 is not None and soak4 is not None:
+        rows.append((OTHERS, max(0.0, host1 - soak1), max(0.0, host4 - soak4)))
+    rows.append((HOST, host1, host4))
+    out = []
+    for name, r1, r4 in rows:
+        first = None if r1 is None else 100.0 * r1
+        last = None if r4 is None else 100.0 * r4
+        ch = last / first - 1.0 if first and last is not None else None
+        out.append(Trend(name=name, first=first, last=last, change=ch, gated=False, ok=True))
+    return out
+
+
+def sample_process(smp: Samples, name: str, pid: int, t: float) -> None:
+    """One process's memory and CPU time at ``t`` (nothing if it is gone)."""
+    kib = rss_kib(pid)
+    if kib is not None:
+        smp.rss.setdefault(name, []).append((t, kib))
+    c = cpu_s(pid)
+    if c is not None:
+        smp.cpu.setdefault(name, []).append((t, c))
+
+
 def sample_once(st: LiveStack, smp: Samples, t: float) -> None:
     smp.t.append(t)
-    for name, pid in st.pids().items():
-        kib = rss_kib(pid)
-        if kib is not None:
-            smp.rss.setdefault(name, []).append((t, kib))
+    for name, pid in {**st.pids(), SOAK: os.getpid()}.items():
+        sample_process(smp, name, pid, t)
+    h = host_cpu_s()
+    if h is not None:
+        smp.host.append((t, *h))
     with st.lock:
         stats = dict(st.obs_data.stats)
     for svc, (_, m) in stats.items():
@@ -181,14 +279,17 @@ def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: 
         sample_once(st, smp, time.monotonic() - t0)
         trials, success = st.done(), st.success_rate()
     memory, rates, lats = analyse(smp, warmup_s)
+    cpu = analyse_cpu(smp, warmup_s)
     if not memory:
         problems.append(f"too few samples after the {warmup_s:g} s warm-up to judge ({len(smp.t)} in all)")
     gated = [x for x in (*memory, *rates, *lats) if x.gated]
     passed = not problems and bool(memory) and all(x.ok for x in gated)
     report = SoakReport(
         minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, samples=len(smp.t), trials=trials,
-        success_rate=success, memory=memory, rates=rates, latencies=lats, problems=problems, passed=passed,
-        criteria="after the warm-up, last quarter vs first: every service's RSS grows < 10%; every steady topic "
+        success_rate=success, memory=memory, cpu=cpu, cores=os.cpu_count() or 0,
+        rates=rates, latencies=lats, problems=problems, passed=passed,
+        criteria="after the warm-up, last quarter vs first: every service's RSS grows < 10% (the soak's own: "
+                 "reported); every steady topic "
                  "keeps >= 90% of its rate; its latency (median of the samples' p50) rises <= 25% + 5 ms",
     )
     return report, smp
@@ -203,7 +304,13 @@ def summary_lines(r: SoakReport) -> list[str]:
     out.append("  memory (RSS, first -> last quarter):")
     for m in r.memory:
         out.append(f"    {m.name:<14} {(m.first or 0) / 1024:7.1f} -> {(m.last or 0) / 1024:7.1f} MiB {pct(m.change)}"
-                   f"{'' if m.ok else '  FAIL'}")
+                   f"{'' if m.ok else '  FAIL'}{'' if m.gated else '  (reported)'}")
+    if r.cpu:
+        out.append(f"  CPU (% of one core of {r.cores}, first -> last quarter; reported, not judged):")
+        for c in r.cpu:
+            first = "  n/a" if c.first is None else f"{c.first:5.1f}"
+            last = "  n/a" if c.last is None else f"{c.last:5.1f}"
+            out.append(f"    {c.name:<20} {first} -> {last} %")
     bad = [x for x in (*r.rates, *r.latencies) if x.gated and not x.ok]
     n_rates = sum(x.gated for x in r.rates)
     n_lat = sum(x.gated for x in r.latencies)
@@ -227,6 +334,8 @@ def summary_lines(r: SoakReport) -> list[str]:
 def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
     out = r.model_dump(mode="json")
     out["rss_kib"] = dict(smp.rss)
+    out["cpu_s"] = dict(smp.cpu)  # (t, CPU seconds used so far) per process
+    out["host_cpu_s"] = smp.host  # (t, busy, elapsed) CPU seconds of the host, summed over its cores
     # (t, uptime_s, count, latency p50, p99) per topic: the rates over time, for a decay's diagnosis
     out["topic_samples"] = dict(smp.topics)
     out["trials_over_time"] = smp.trials

@@ -4,6 +4,7 @@ the 5-minute CI soak through `esther bench soak` (memory growth < 10%, no decay 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -12,7 +13,20 @@ from pathlib import Path
 import psutil
 import pytest
 
-from esther_stack.soak import Samples, analyse, rss_kib, run_soak
+from esther_stack.soak import (
+    ALL,
+    HOST,
+    OTHERS,
+    SOAK,
+    Samples,
+    analyse,
+    analyse_cpu,
+    cpu_s,
+    host_cpu_s,
+    rss_kib,
+    run_soak,
+    summary_lines,
+)
 
 
 def _samples(rss_growth: float, rate_drop: float, latency_rise_ms: float) -> Samples:
@@ -50,6 +64,57 @@ def test_rss_of_this_process() -> None:
     assert rss_kib(2**22 + 12345) is None
 
 
+def test_cpu_time_of_this_process_and_the_host() -> None:
+    t0 = time.process_time()
+    c0 = cpu_s(os.getpid())
+    h0 = host_cpu_s()
+    while time.process_time() - t0 < 0.3:  # burn 0.3 s of CPU
+        pass
+    c1 = cpu_s(os.getpid())
+    h1 = host_cpu_s()
+    assert c0 is not None and c1 is not None and h0 is not None and h1 is not None
+    assert 0.2 < c1 - c0 < 1.0  # clock ticks: 10 ms
+    busy0, total0 = h0
+    busy1, total1 = h1
+    assert 0.2 < busy1 - busy0 <= total1 - total0 and busy1 <= total1
+    assert cpu_s(2**22 + 12345) is None
+
+
+def test_cpu_shares_first_and_last_quarter() -> None:
+    """A service whose demand doubles, a flat one, the soak's parent, and a host whose others take a core."""
+    smp = Samples()
+    used = {"base_driver": 0.0, "sim": 0.0, SOAK: 0.0}
+    busy = 0.0
+    for i in range(41):
+        t = 5.0 * i
+        smp.t.append(t)
+        for name, c in used.items():
+            smp.cpu.setdefault(name, []).append((t, c))
+        smp.host.append((t, busy, 2 * t))
+        late = t >= 100.0
+        share = {"base_driver": 0.4 if late else 0.2, "sim": 0.3, SOAK: 0.1}
+        for name in used:
+            used[name] += 5.0 * share[name]
+        busy += 5.0 * (sum(share.values()) + (1.0 if late else 0.0))
+    # sim restarted after sample 35: its count starts again (that interval, 1.5 s of 15 s, is lost)
+    smp.cpu["sim"][36:] = [(t, c - 50.0) for t, c in smp.cpu["sim"][36:]]
+    got = {c.name: (c.first, c.last) for c in analyse_cpu(smp, warmup_s=0.0)}
+    assert set(got) == {"base_driver", "sim", SOAK, ALL, OTHERS, HOST}
+
+    def near(name: str, first: float, last: float) -> bool:
+        f, la = got[name]
+        return f is not None and la is not None and abs(f - first) < 1.0 and abs(la - last) < 1.0
+
+    assert near("base_driver", 20.0, 40.0) and near("sim", 30.0, 27.0) and near(SOAK, 10.0, 10.0)
+    assert near(ALL, 60.0, 77.0) and near(OTHERS, 0.0, 103.0) and near(HOST, 60.0, 180.0)
+    assert all(not c.gated and c.ok for c in analyse_cpu(smp, warmup_s=0.0))
+    # the parent's RSS is reported, not judged: its trial log grows with the trials
+    for i, t in enumerate(smp.t):
+        smp.rss.setdefault(SOAK, []).append((t, 100_000 + 5_000 * i))
+    mem, _, _ = analyse(smp, warmup_s=0.0)
+    assert [(m.name, m.gated, m.ok) for m in mem] == [(SOAK, False, True)]
+
+
 @pytest.mark.slow
 def test_short_soak_measures_every_service(tmp_path: Path) -> None:
     report, smp = run_soak(0.5, sample_s=2.0, warmup_s=5.0, folder=tmp_path)
@@ -58,7 +123,12 @@ def test_short_soak_measures_every_service(tmp_path: Path) -> None:
     assert not report.problems, report.problems
     names = {m.name for m in report.memory}
     assert {"router", "sim", "fusion", "strategizer", "base_driver", "arm_driver", "rig1", "rig6"} <= names
+    assert SOAK in names
     assert all(m.first is not None and m.first > 20_000 for m in report.memory)  # KiB: a Python process
+    cpu = {c.name: c for c in report.cpu}
+    assert names | {ALL, OTHERS, HOST} <= set(cpu), set(cpu)
+    assert all(c.first is not None and c.first > 0.0 for n, c in cpu.items() if n not in (OTHERS, "router"))
+    assert any(line.strip().startswith(HOST) for line in summary_lines(report))
     gated = {r.name.split("|")[0] for r in report.rates if r.gated}
     # Periodic topics are judged (the fusion's outputs follow the balls: in 30 s they may not count as steady).
     assert {"sim/0", "base_driver/0"} <= gated, gated
