@@ -1,8 +1,9 @@
 """The soak: the live match (every service its own process over zenoh) fed balls for M minutes while
 every service's memory and its statistics are sampled; memory growth and rate/latency trends judged.
 
-- memory: each process's VmRSS (``/proc/<pid>/status``) every ``sample_s``, the soak's own process
-  ("soak": its observer, trial log and sampler) included;
+- memory: each process's resident memory less its shared memory (VmRSS - RssShmem, ``/proc/<pid>/status``)
+  every ``sample_s``, the soak's own process ("soak": its observer, trial log and sampler) included; the
+  shared memory (zenoh's pools in /dev/shm, mapped once per sender: see :func:`memory_kib`) is reported;
 - CPU: each process's utime + stime (``/proc/<pid>/stat``) and the host's busy time (``/proc/stat``)
   at the same samples: each one's share (% of one core) in the first and the last quarter, and the
   rest of the host's ("others": every process outside the soak). Reported, not judged: it says
@@ -52,6 +53,18 @@ def rss_kib(pid: int) -> int | None:
     return None if got is None else got["VmRSS"]
 
 
+def memory_kib(pid: int) -> tuple[int, int] | None:
+    """(own, shared) resident KiB of a process: VmRSS less RssShmem, and RssShmem; None if it is gone.
+
+    Shared memory is left out of the judged figure: zenoh (1.x) moves every message over 3 KiB through
+    a 16 MiB pool in /dev/shm per sending session, and a process that receives from a new sender maps
+    the sender's pool (16 MiB + 1.25 MiB of metadata, resident at once) whenever that first happens: a
+    one-off step of ~17 MiB in VmRSS, counted again in every process that maps it, with nothing grown.
+    """
+    got = _status_kib(pid, ("VmRSS", "RssShmem"))
+    return None if got is None else (got["VmRSS"] - got["RssShmem"], got["RssShmem"])
+
+
 _TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
@@ -88,7 +101,8 @@ HOST = "host"
 @dataclass
 class Samples:
     t: list[float] = field(default_factory=list)  # seconds since the stack was up
-    rss: dict[str, list[tuple[float, int]]] = field(default_factory=dict)  # service -> (t, KiB)
+    rss: dict[str, list[tuple[float, int]]] = field(default_factory=dict)  # service -> (t, KiB) own: less shmem
+    shmem: dict[str, list[tuple[float, int]]] = field(default_factory=dict)  # service -> (t, KiB) RssShmem
     cpu: dict[str, list[tuple[float, float]]] = field(default_factory=dict)  # service -> (t, CPU seconds)
     host: list[tuple[float, float, float]] = field(default_factory=list)  # (t, busy CPU s, elapsed CPU s)
     # "service|direction|key" -> (t, uptime_s, count, latency_p50_ms, latency_p99_ms)
@@ -113,6 +127,7 @@ class SoakReport(BaseModel):
     trials: int
     success_rate: float | None
     memory: list[Trend]
+    shared_memory: list[Trend] = Field(default_factory=list, description="RssShmem KiB; not judged")
     cpu: list[Trend] = Field(default_factory=list, description="% of one core, first and last quarter; not judged")
     cores: int = Field(default=0, description="the host's CPU count")
     rates: list[Trend]
@@ -185,6 +200,21 @@ def analyse(smp: Samples, warmup_s: float, *, max_growth: float = 0.10, min_rate
     return memory, rates, lats
 
 
+def analyse_shared(smp: Samples, warmup_s: float) -> list[Trend]:
+    """Each process's shared memory (KiB), first quarter after the warm-up and last (reported only)."""
+    span = _quarters(smp.t, warmup_s)
+    if span is None:
+        return []
+    a, q1, q4 = span
+    out = []
+    for name, series in sorted(smp.shmem.items()):
+        first = _mean([v for t, v in series if a <= t <= q1])
+        last = _mean([v for t, v in series if t >= q4])
+        ch = last / first - 1.0 if first and last is not None else None
+        out.append(Trend(name=name, first=first, last=last, change=ch, gated=False, ok=True))
+    return out
+
+
 def _cpu_rate(series: list[tuple[float, float]], lo: float, hi: float) -> float | None:
     """CPU seconds per second over the samples in [lo, hi] (a restarted process's reset skipped)."""
     w = [(t, c) for t, c in series if lo <= t <= hi]
@@ -226,10 +256,11 @@ def analyse_cpu(smp: Samples, warmup_s: float) -> list[Trend]:
 
 
 def sample_process(smp: Samples, name: str, pid: int, t: float) -> None:
-    """One process's memory and CPU time at ``t`` (nothing if it is gone)."""
-    kib = rss_kib(pid)
-    if kib is not None:
-        smp.rss.setdefault(name, []).append((t, kib))
+    """One process's memory (own and shared) and CPU time at ``t`` (nothing if it is gone)."""
+    mem = memory_kib(pid)
+    if mem is not None:
+        smp.rss.setdefault(name, []).append((t, mem[0]))
+        smp.shmem.setdefault(name, []).append((t, mem[1]))
     c = cpu_s(pid)
     if c is not None:
         smp.cpu.setdefault(name, []).append((t, c))
@@ -280,16 +311,17 @@ def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: 
         trials, success = st.done(), st.success_rate()
     memory, rates, lats = analyse(smp, warmup_s)
     cpu = analyse_cpu(smp, warmup_s)
+    shared = analyse_shared(smp, warmup_s)
     if not memory:
         problems.append(f"too few samples after the {warmup_s:g} s warm-up to judge ({len(smp.t)} in all)")
     gated = [x for x in (*memory, *rates, *lats) if x.gated]
     passed = not problems and bool(memory) and all(x.ok for x in gated)
     report = SoakReport(
         minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, samples=len(smp.t), trials=trials,
-        success_rate=success, memory=memory, cpu=cpu, cores=os.cpu_count() or 0,
+        success_rate=success, memory=memory, shared_memory=shared, cpu=cpu, cores=os.cpu_count() or 0,
         rates=rates, latencies=lats, problems=problems, passed=passed,
-        criteria="after the warm-up, last quarter vs first: every service's RSS grows < 10% (the soak's own: "
-                 "reported); every steady topic "
+        criteria="after the warm-up, last quarter vs first: every service's RSS less shared memory grows < 10% "
+                 "(the soak's own: reported); every steady topic "
                  "keeps >= 90% of its rate; its latency (median of the samples' p50) rises <= 25% + 5 ms",
     )
     return report, smp
@@ -301,10 +333,13 @@ def summary_lines(r: SoakReport) -> list[str]:
 
     out = [f"soak: {r.minutes:g} min, {r.samples} samples, {r.trials} trials, success "
            + ("n/a" if r.success_rate is None else f"{100 * r.success_rate:.0f}%")]
-    out.append("  memory (RSS, first -> last quarter):")
+    out.append("  memory (RSS less shared memory, first -> last quarter; shared memory after it):")
+    shared = {x.name: x for x in r.shared_memory}
     for m in r.memory:
+        sh = shared.get(m.name)
+        shm = "" if sh is None else f"  shm {(sh.first or 0) / 1024:5.1f} -> {(sh.last or 0) / 1024:5.1f}"
         out.append(f"    {m.name:<14} {(m.first or 0) / 1024:7.1f} -> {(m.last or 0) / 1024:7.1f} MiB {pct(m.change)}"
-                   f"{'' if m.ok else '  FAIL'}{'' if m.gated else '  (reported)'}")
+                   f"{shm}{'' if m.ok else '  FAIL'}{'' if m.gated else '  (reported)'}")
     if r.cpu:
         out.append(f"  CPU (% of one core of {r.cores}, first -> last quarter; reported, not judged):")
         for c in r.cpu:
@@ -333,7 +368,8 @@ def summary_lines(r: SoakReport) -> list[str]:
 
 def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
     out = r.model_dump(mode="json")
-    out["rss_kib"] = dict(smp.rss)
+    out["rss_kib"] = dict(smp.rss)  # VmRSS less RssShmem
+    out["shmem_kib"] = dict(smp.shmem)
     out["cpu_s"] = dict(smp.cpu)  # (t, CPU seconds used so far) per process
     out["host_cpu_s"] = smp.host  # (t, busy, elapsed) CPU seconds of the host, summed over its cores
     # (t, uptime_s, count, latency p50, p99) per topic: the rates over time, for a decay's diagnosis

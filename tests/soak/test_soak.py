@@ -8,8 +8,10 @@ import os
 import subprocess
 import sys
 import time
+from multiprocessing import shared_memory
 from pathlib import Path
 
+import numpy as np
 import psutil
 import pytest
 
@@ -21,10 +23,13 @@ from esther_stack.soak import (
     Samples,
     analyse,
     analyse_cpu,
+    analyse_shared,
     cpu_s,
     host_cpu_s,
+    memory_kib,
     rss_kib,
     run_soak,
+    sample_process,
     summary_lines,
 )
 
@@ -62,6 +67,43 @@ def test_rss_of_this_process() -> None:
     kib = rss_kib(psutil.Process().pid)
     assert kib is not None and abs(kib * 1024 - psutil.Process().memory_info().rss) < 0.2 * kib * 1024
     assert rss_kib(2**22 + 12345) is None
+
+
+def test_a_shared_memory_segment_mapped_is_no_growth() -> None:
+    """The base driver's +21% in the hour (issue 10): one 16 MiB zenoh pool in /dev/shm (plus its 1.25 MiB
+    of metadata) mapped when a new sender's first large message arrived, 17-18 minutes in. Shared memory
+    is reported, not judged: the same segment mapped here moves the judged figure by little."""
+    smp = Samples()
+    pid = os.getpid()
+    for i in range(8):
+        smp.t.append(float(i))
+        sample_process(smp, "base_driver", pid, float(i))
+    before = memory_kib(pid)
+    vm_before = rss_kib(pid)
+    shm = shared_memory.SharedMemory(create=True, size=16 << 20)
+    try:
+        assert shm.buf is not None
+        pages = np.frombuffer(shm.buf, dtype=np.uint8)
+        pages[::4096] = 1  # every page resident, as zenoh's pools are
+        for i in range(8, 16):
+            smp.t.append(float(i))
+            sample_process(smp, "base_driver", pid, float(i))
+        after = memory_kib(pid)
+        vm_after = rss_kib(pid)
+        del pages
+    finally:
+        shm.close()
+        shm.unlink()
+    assert before is not None and after is not None and vm_before is not None and vm_after is not None
+    assert vm_after - vm_before >= 15 << 10  # VmRSS (the judged figure before): +16 MiB
+    assert after[1] - before[1] >= 15 << 10  # all of it shared memory
+    assert abs(after[0] - before[0]) < 2 << 10
+    mem, _, _ = analyse(smp, warmup_s=0.0)
+    assert [(m.name, m.gated, m.ok) for m in mem] == [("base_driver", True, True)], mem
+    assert mem[0].change is not None and abs(mem[0].change) < 0.05
+    shared = analyse_shared(smp, warmup_s=0.0)
+    assert shared[0].first is not None and shared[0].last is not None
+    assert shared[0].last - shared[0].first >= 15 << 10 and not shared[0].gated
 
 
 def test_cpu_time_of_this_process_and_the_host() -> None:
@@ -137,9 +179,9 @@ def test_short_soak_measures_every_service(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="open defect (issue 10): of three fresh-clone runs on 2 cores one passed, "
-                   "one failed the latency gate, one found the strategizer's RSS +19% in 5 minutes with no "
-                   "ball returned; the report it prints is the evidence")
+@pytest.mark.xfail(strict=False, reason="issue 10: of three fresh-clone runs on 2 cores one passed, one failed the "
+                   "latency gate (the soak alone keeps both cores busy: whatever else runs takes from it, see "
+                   "its CPU lines), one found the strategizer's RSS +19% (a zenoh pool mapped, now left out)")
 def test_five_minute_soak(tmp_path: Path) -> None:
     out = tmp_path / "soak.json"
     r = subprocess.run([sys.executable, "-m", "esther_stack", "bench", "soak", "--minutes", "5", "--json", str(out),
