@@ -116,6 +116,34 @@ def test_arm_refusal_drops_the_plan_and_leaving_autonomous_brakes() -> None:
     assert not np.any(stop.command.points[-1].qd)
 
 
+def test_a_lost_refusal_still_drops_the_plan() -> None:
+    """Issue 10's soak: the driver's one REFUSED state lost (latest-only, in a burst after a stall), the
+    arm holding its last plan at the ready pose. The plan it never ran must not stay ours: planned from
+    that stroke's follow-through, every later ball was refused ("joint 1 needs 1400 ms to reach its
+    swing start") for 13 minutes."""
+    c = core()
+    out = c.on_prediction(pred(1.0), 1.0)
+    assert out.command is not None and out.plan is not None and c.active is not None
+    pid, start = out.plan.plan_id, out.command.start
+    held = s.ArmState(stamp=start + 0.05, q=tuple(c.ready_q), qd=(0.0,) * 7, status=s.ArmStatus.HOLDING,
+                      plan_id=pid - 1)
+    assert not c.on_arm_state(held).events  # on its way (the bus, the driver's tick): still ours
+    assert c.active is not None and c.active.plan_id == pid
+    dropped = c.on_arm_state(held.model_copy(update={"stamp": start + 0.15}))
+    assert c.active is None
+    assert any(m == "arm dropped our trajectory" and "not taken" in f["reason"] and f["plan_id"] == pid
+               for m, f in dropped.events)
+    # The next ball is planned from where the arm is, and sent.
+    c.tick(3.0)
+    again = c.on_prediction(pred(3.0, t_cross=4.0, flight=2), 3.0)
+    assert again.command is not None and again.plan is not None and again.plan.status == s.PlanStatus.PLANNED
+    # A plan the arm took stays ours while it runs and after (the arm's state names it).
+    c.on_arm_state(held.model_copy(update={"stamp": again.command.start + 0.01, "plan_id": again.plan.plan_id,
+                                           "status": s.ArmStatus.EXECUTING}))
+    c.on_arm_state(held.model_copy(update={"stamp": again.command.start + 2.0, "plan_id": again.plan.plan_id}))
+    assert c.active is not None and c.active.plan_id == again.plan.plan_id
+
+
 def test_returns_to_the_ready_pose_after_the_swing() -> None:
     c = core()
     q_away = c.ready_q + 0.3

@@ -82,6 +82,10 @@ class CoreConfig:
     swing_max_height_std_m: float = 0.05
     # A held or faulted arm counts as at rest (the driver's hold point) below this joint speed.
     arm_at_rest_rps: float = 0.05
+    # The driver runs an accepted command from its start and refuses one arriving 5 ms after it: an
+    # arm state stamped this long after our command's start that names another plan says it was
+    # never taken (the driver's one REFUSED state for it can be lost, see on_arm_state).
+    arm_take_s: float = 0.1
 
 
 Event = tuple[str, dict[str, Any]]
@@ -192,6 +196,14 @@ class StrategizerCore:
         if a is not None and ((msg.plan_id == a.plan_id and msg.status == s.ArmStatus.REFUSED)
                               or msg.status in (s.ArmStatus.SAFE_HOLD, s.ArmStatus.FAULT)):
             out.log("arm dropped our trajectory", plan_id=a.plan_id, status=str(msg.status), reason=msg.reason)
+            self.active = None
+        # The driver says REFUSED in one state only, and arm states come latest-only at 250 Hz: a node
+        # that stalls gets a burst and keeps the last (a 13-minute soak stretch had every ball refused,
+        # planned from the end of a stroke the arm never ran). A state well after our start that
+        # still names another plan means ours was not taken: plan again from where the arm is.
+        elif a is not None and msg.plan_id != a.plan_id and msg.stamp > a.start + self.cfg.arm_take_s:
+            out.log("arm dropped our trajectory", plan_id=a.plan_id, status=str(msg.status),
+                    reason=f"not taken: the arm runs plan {msg.plan_id} {msg.stamp - a.start:.3f} s after our start")
             self.active = None
         return out
 
