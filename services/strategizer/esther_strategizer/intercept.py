@@ -137,7 +137,12 @@ _PHI = np.linspace(-math.pi / 2, math.pi / 2, 91)
 
 def flight_range(speed: float, elevation: float, height: float, drag_k: float = DRAG_K) -> float:
     """Horizontal distance a ball launched at ``speed`` and ``elevation`` from ``height`` flies before
-    landing, under gravity and quadratic drag (midpoint steps of 20 ms)."""
+    it comes down through zero height, under gravity and quadratic drag (midpoint steps of 20 ms).
+
+    ``height`` is the launch above the aim: negative when the aim is above the contact (the lab's,
+    the feeder's plane at 1.6 m). Such a ball must rise through zero first; one whose apex stays
+    below it falls short (0).
+    """
     vx, vz = speed * math.cos(elevation), speed * math.sin(elevation)
     x, z, dt = 0.0, height, 0.02
     for _ in range(300):
@@ -146,8 +151,10 @@ def flight_range(speed: float, elevation: float, height: float, drag_k: float = 
         vm = math.hypot(mx, mz)
         x_new, z_new = x + mx * dt, z + mz * dt
         vx, vz = vx - dt * drag_k * vm * mx, vz - dt * (GRAVITY_MPS2 + drag_k * vm * mz)
-        if z_new <= 0.0:
+        if z_new <= 0.0 and z >= 0.0:
             return x + (x_new - x) * z / max(z - z_new, 1e-9)
+        if z < 0.0 and mz <= 0.0:  # the apex below the aim
+            return 0.0
         x, z = x_new, z_new
     return x
 
