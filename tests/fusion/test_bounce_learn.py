@@ -100,8 +100,11 @@ def test_a_gripping_bounce_gives_back_the_spin_it_turned_into_speed() -> None:
     i = int(np.argmax(np.diff(np.sign(xs[:, 5])) > 0))
     pre, post = xs[i - 50].copy(), xs[i + 60]
     pre[6:9] = 30.0 * across_axis(pre[3:6])  # the estimate before the bounce: the lift hid most of it
-    w = measure_spin((ts[i - 50], pre), (ts[i + 60], post), BallModel(), BounceLearnConfig())
-    assert w is not None and abs(w - 180.0) < 2.0
+    w = measure_spin((ts[i - 50], pre), (ts[i + 60], post), BallModel(), BounceLearnConfig(), spin_std=100.0)
+    assert w is not None and abs(w - 180.0) < 8.0  # the grip share (+-0.12) takes a little of it
+    # an estimate sure of its spin (a flat court ball's lift shows it): the grip takes more of the difference
+    w_sure = measure_spin((ts[i - 50], pre), (ts[i + 60], post), BallModel(), BounceLearnConfig(), spin_std=20.0)
+    assert w_sure is not None and 30.0 < w_sure < w - 20.0
 
 
 def test_a_sliding_bounce_says_nothing_of_the_spin() -> None:

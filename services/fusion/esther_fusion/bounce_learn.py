@@ -229,44 +229,69 @@ def _bounce_ends(pre: tuple[float, F64], post: tuple[float, F64], model: BallMod
 
 
 def measure_spin(pre: tuple[float, F64], post: tuple[float, F64], model: BallModel,
-                 cfg: BounceLearnConfig, *, max_radps: float = 600.0) -> float | None:
-    """The spin across the path at the bounce that best maps the flight before onto the flight after.
+                 cfg: BounceLearnConfig, *, spin_std: float = 100.0, max_radps: float = 600.0) -> float | None:
+    """The spin across the path at the bounce, from the flight before it and the flight after it.
 
-    The other spin components and the bounce parameters are held at the estimate and the model. A
-    one-dimensional search (grid, then golden section): the impulse model switches between sliding
-    and gripping in it. None if the bounce does not see the spin (it slid throughout: within
-    ``velocity_std_mps`` for 50 rad/s either way) or the ends cannot be found.
+    A gripping bounce removes a share of the contact point's slip, which the spin and the grip share
+    set together: one bounce cannot tell them apart. So both are fitted, each held to its prior (the
+    estimate's spin, ``spin_std`` its std along the axis; the model's grip share and its std), and
+    share the difference by their uncertainties: a launcher's topspin the lift could not show (std
+    ~90 rad/s) takes nearly all of it, a flat ball's spin on a court whose grip differs from the
+    model's (std ~20 rad/s) little. A grid on the spin first (the impulse model switches between
+    sliding and gripping along it), then Gauss-Newton on both. None if the bounce does not see the
+    spin (it slid throughout: its fit leaves the spin's prior std nearly as it was) or the ends
+    cannot be found.
     """
     ends = _bounce_ends(pre, post, model, cfg)
     if ends is None:
         return None
     x_minus, v_plus = ends
     a = across_axis(x_minus[3:6])
-    s_now = float(a @ x_minus[6:9])
+    s0 = float(a @ x_minus[6:9])
+    k0, sk = model.grip_share, max(model.grip_share_std, 1e-3)
+    sv = cfg.velocity_std_mps
+    base = np.array([model.restitution, model.friction, k0])
 
-    def cost(sv: float) -> float:
+    def resid(sp: float, k: float) -> F64:
         x = x_minus.copy()
-        x[6:9] += (sv - s_now) * a
-        y, _, _ = bounce_map(x, model, with_jacobian=False)
-        r = v_plus - y[3:6]
+        x[6:9] += (sp - s0) * a
+        p = base.copy()
+        p[2] = min(max(k, 0.0), 1.0)
+        y, _, _ = bounce_map(x, model, p, with_jacobian=False)
+        return np.concatenate([(v_plus - y[3:6]) / sv, [(sp - s0) / spin_std, (k - k0) / sk]])
+
+    def cost(sp: float, k: float) -> float:
+        r = resid(sp, k)
         return float(r @ r)
 
     grid = np.linspace(-max_radps, max_radps, 121)
-    costs = [cost(float(g)) for g in grid]
-    i = int(np.argmin(costs))
-    lo, hi = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
-    gr = (math.sqrt(5.0) - 1.0) / 2.0
-    for _ in range(30):
-        m1, m2 = hi - gr * (hi - lo), lo + gr * (hi - lo)
-        if cost(m1) < cost(m2):
-            hi = m2
-        else:
-            lo = m1
-    best = 0.5 * (lo + hi)
-    c0 = cost(best)
-    if not math.isfinite(c0) or min(cost(best - 50.0), cost(best + 50.0)) - c0 < cfg.velocity_std_mps**2:
+    sp = float(grid[int(np.argmin([cost(float(g), k0) for g in grid]))])
+    k = k0
+    H = np.eye(2)
+    for _ in range(8):
+        r = resid(sp, k)
+        J = np.column_stack([(resid(sp + 1.0, k) - resid(sp - 1.0, k)) / 2.0,
+                             (resid(sp, k + 1e-3) - resid(sp, k - 1e-3)) / 2e-3])
+        H = J.T @ J
+        try:
+            d = -np.linalg.solve(H, J.T @ r)
+        except np.linalg.LinAlgError:
+            return None
+        step = 1.0
+        while step > 1e-3 and cost(sp + step * d[0], k + step * d[1]) > cost(sp, k):
+            step *= 0.5
+        sp, k = sp + step * float(d[0]), k + step * float(d[1])
+        if abs(d[0]) < 0.01 and abs(d[1]) < 1e-5:
+            break
+    if not (math.isfinite(sp) and abs(sp) <= max_radps):
         return None
-    return best
+    try:
+        post_std = math.sqrt(float(np.linalg.inv(H)[0, 0]))
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if post_std > 0.7 * spin_std:  # the bounce barely saw it
+        return None
+    return sp
 
 
 def measure_bounce(pre: tuple[float, F64], post: tuple[float, F64], model: BallModel,

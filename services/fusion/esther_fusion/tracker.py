@@ -108,11 +108,12 @@ class Track:
     pre_bounce: tuple[float, F64] | None = None
     after_bounce: int = 0
     spin_anchored: bool = False  # the spin prior is on the known heading's axes (anchor_spin)
+    pre_bounce_spin_var: float = 0.0  # that estimate's variance of the spin across the path, (rad/s)^2
 
     def copy(self) -> Track:
         return Track(Gaussian(self.g.x.copy(), self.g.P.copy()), self.t, self.flight_id, self.detections,
                      self.bounced, self.last_fused, self.rejects_in_row, self.pre_bounce, self.after_bounce,
-                     self.spin_anchored)
+                     self.spin_anchored, self.pre_bounce_spin_var)
 
 
 @dataclass
@@ -309,10 +310,13 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
         state.pending.clear()
     if tr is not None:
         before = (tr.t, tr.g.x)
+        g_before = tr.g
         g, bounces = predict(tr.g, fix.stamp - tr.t, model, noise)
         tr.g, tr.t = g, max(tr.t, fix.stamp)
         if bounces > 0 and not tr.bounced:
             tr.pre_bounce = before
+            a = across_axis(g_before.x[3:6])
+            tr.pre_bounce_spin_var = float(a @ g_before.P[6:9, 6:9] @ a)
         tr.bounced = tr.bounced or bounces > 0
         v = g.x[3:6]
         clock = (cfg.rig_clock_std_s**2) * np.outer(v, v)
@@ -499,9 +503,11 @@ class Fusion:
         sb = self.spin
         if sb is not None:
             # A gripping bounce cannot tell the spin from the grip (both set the slip it removes):
-            # the spin takes the difference, and the bounce learner sees the flight with it, so that
-            # a spin the lift hid is not learned as a floor without grip.
-            w = measure_spin((t_pre, x_pre), (tr.t, tr.g.x), self.model, lr.cfg)
+            # the two share the difference by their uncertainties (measure_spin), and the bounce
+            # learner sees the flight with the spin so found, so that a spin the lift hid is not
+            # learned as a floor without grip.
+            w = measure_spin((t_pre, x_pre), (tr.t, tr.g.x), self.model, lr.cfg,
+                             spin_std=math.sqrt(max(tr.pre_bounce_spin_var, 1.0)))
             if w is not None and sb.add(w):
                 self.cfg = replace(self.cfg, spin_prior=sb.prior())
                 a = across_axis(x_pre[3:6])
