@@ -8,7 +8,7 @@ Geometry of the FEG at contact (the chair facing ``chair_yaw``, the WAM mounted 
 - palm yaw turns the face about the racket's shaft: it is chosen so that the string-bed normal
   sends the ball toward the aim point, from the impact law
   ``v_out = v_in + (1 + e) ((V - v_in) . n) n`` (e: the racket's apparent COR at the centre) and a
-  drag-free ballistic elevation (the planner's own simple model, not the simulator's);
+  ballistic elevation with quadratic drag (the planner's own simple model, not the simulator's);
 - the chair keeps its x (it drives along y when facing +y) and goes to the y that puts the racket
   centre on the ball's path.
 """
