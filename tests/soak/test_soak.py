@@ -118,7 +118,7 @@ def test_cpu_time_of_this_process_and_the_host() -> None:
     assert 0.2 < c1 - c0 < 1.0  # clock ticks: 10 ms
     busy0, total0 = h0
     busy1, total1 = h1
-    assert 0.2 < busy1 - busy0 <= total1 - total0 and busy1 <= total1
+    assert 0.2 < busy1 - busy0 <= total1 - total0 + 1e-6 and busy1 <= total1  # a host all busy: equal
     assert cpu_s(2**22 + 12345) is None
 
 
