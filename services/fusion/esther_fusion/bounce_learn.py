@@ -247,6 +247,13 @@ def measure_spin(pre: tuple[float, F64], post: tuple[float, F64], model: BallMod
         return None
     x_minus, v_plus = ends
     a = across_axis(x_minus[3:6])
+    # The rifle spin (about the heading) is set to zero, its prior: launchers and strokes barely make
+    # it, and what an estimate holds of it comes from its start prior's axes (four noisy fixes, tens
+    # of degrees off). Left in, its lateral slip read as a floor with little grip: the lab launcher's
+    # 175 rad/s measured 240-300 with the grip share down to 0.25.
+    h = np.array([a[1], -a[0], 0.0])
+    x_minus = x_minus.copy()
+    x_minus[6:9] -= float(h @ x_minus[6:9]) * h
     s0 = float(a @ x_minus[6:9])
     k0, sk = model.grip_share, max(model.grip_share_std, 1e-3)
     sv = cfg.velocity_std_mps

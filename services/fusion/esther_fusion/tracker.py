@@ -187,18 +187,25 @@ def fit_start(fixes: list[Fix], model: BallModel, cfg: TrackerConfig) -> tuple[G
     x[:6] = sol
     P = np.zeros((N_STATE, N_STATE))
     P[:6, :6] = cov * cfg.init_pos_inflate
-    # Spin prior in the flight's horizontal frame: heading h, across = z x h, vertical z. The
-    # heading comes from a short noisy arc; the session's spin, once learned, is put on the axes of
-    # the heading then known (anchor_spin). Widening the rifle variance here by the heading's
-    # uncertainty instead cost court-8m 6 points of success (96% -> 90% hit): that variance reaches
-    # the lateral kick of the bounce.
-    h = np.array([sol[3], sol[4], 0.0])
-    h = h / float(np.linalg.norm(h)) if float(np.linalg.norm(h)) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    # Spin prior in the flight's horizontal frame: heading h, across = z x h, vertical z. The heading
+    # comes from a short noisy arc: an across spin w on an axis off by d_theta is w d_theta of rifle
+    # spin, so with a learned population (mean m, std s) the rifle variance takes (m^2 + s^2) times
+    # the heading's variance: the data can then turn the lab launcher's 170 rad/s onto the true axis
+    # before anchor_spin puts it there. Without one it stays the rifle's own prior: widened by
+    # 100 rad/s (the start prior) times the heading's error it cost court-8m 6 points of success.
+    vh = np.array([sol[3], sol[4], 0.0])
+    speed_h = float(np.linalg.norm(vh))
+    h = vh / speed_h if speed_h > 1e-6 else np.array([1.0, 0.0, 0.0])
     up = np.array([0.0, 0.0, 1.0])
     across = np.cross(up, h)
+    rifle_var = cfg.init_rifle_spin_std_radps**2
+    if cfg.spin_prior is not None:
+        m, sd = cfg.spin_prior
+        var_heading = float(across[:2] @ cov[3:5, 3:5] @ across[:2]) * cfg.init_pos_inflate / max(speed_h, 1.0) ** 2
+        rifle_var += (m * m + sd * sd) * min(var_heading, 1.0)
     P[6:, 6:] = (cfg.init_spin_std_radps**2 * np.outer(across, across)
                  + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
-                 + cfg.init_rifle_spin_std_radps**2 * np.outer(h, h))
+                 + rifle_var * np.outer(h, h))
     return Gaussian(x, P), chi2 / dof
 
 
