@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from enum import Enum
 from typing import Generic, TypeVar
 
 from pydantic import BaseModel
@@ -28,12 +29,29 @@ def _seg(value: str, what: str) -> str:
     return value
 
 
+class Delivery(Enum):
+    """How a topic's messages cross a congested link (a Wi-Fi rig, a router on two busy cores).
+
+    - ``STREAM``: periodic, or superseded by the next message (detections, states, truth): dropped
+      when the link's queue is full, so a sender's loop never waits on the network;
+    - ``EVENT``: each message matters and the next may not come for seconds (a mode change, a plan,
+      a stroke's trajectory, a trial's outcome): a queue of its own above the streams' priority, and
+      the sender waits rather than drop it;
+    - ``SAFETY``: the E-stop: the highest priority, sent at once (not batched), never dropped.
+    """
+
+    STREAM = "stream"
+    EVENT = "event"
+    SAFETY = "safety"
+
+
 @dataclass(frozen=True)
 class Topic(Generic[T]):
-    """A key expression and the model of the messages published on it."""
+    """A key expression, the model of the messages published on it and how they are delivered."""
 
     key: str
     model: type[T]
+    delivery: Delivery = Delivery.STREAM
 
 
 @dataclass(frozen=True)
@@ -72,11 +90,11 @@ class Keys:
     # --- strategizer
     @property
     def hit_plane(self) -> Topic[s.HitPlane]:
-        return Topic(f"{self.root}/plan/hit_plane", s.HitPlane)
+        return Topic(f"{self.root}/plan/hit_plane", s.HitPlane, Delivery.EVENT)
 
     @property
     def stroke_plan(self) -> Topic[s.StrokePlan]:
-        return Topic(f"{self.root}/plan/stroke", s.StrokePlan)
+        return Topic(f"{self.root}/plan/stroke", s.StrokePlan, Delivery.EVENT)
 
     @property
     def base_goal(self) -> Topic[s.BaseGoal]:
@@ -84,7 +102,7 @@ class Keys:
 
     @property
     def arm_command(self) -> Topic[s.ArmCommand]:
-        return Topic(f"{self.root}/plan/arm_command", s.ArmCommand)
+        return Topic(f"{self.root}/plan/arm_command", s.ArmCommand, Delivery.EVENT)
 
     # --- drivers
     @property
@@ -102,7 +120,7 @@ class Keys:
     # --- operations
     @property
     def mode(self) -> Topic[s.ModeState]:
-        return Topic(f"{self.root}/ops/mode", s.ModeState)
+        return Topic(f"{self.root}/ops/mode", s.ModeState, Delivery.EVENT)
 
     @property
     def mode_request(self) -> Service[s.ModeRequest, s.ModeReply]:
@@ -110,13 +128,13 @@ class Keys:
 
     @property
     def estop(self) -> Topic[s.EStop]:
-        return Topic(f"{self.root}/ops/estop", s.EStop)
+        return Topic(f"{self.root}/ops/estop", s.EStop, Delivery.SAFETY)
 
     @property
     def estop_release(self) -> Topic[s.EStop]:
         """Releases only (``engaged`` false), on their own key: the router lets only ``ops`` publish
         here, while anyone may engage on ``estop`` (an ACL cannot look inside a payload)."""
-        return Topic(f"{self.root}/ops/estop/release", s.EStop)
+        return Topic(f"{self.root}/ops/estop/release", s.EStop, Delivery.SAFETY)
 
     def health(self, service: str, instance: str) -> Topic[s.Health]:
         return Topic(f"{self.root}/health/{_seg(service, 'service')}/{_seg(instance, 'instance')}", s.Health)
@@ -149,7 +167,7 @@ class Keys:
 
     @property
     def trial_events(self) -> Topic[s.TrialEvent]:
-        return Topic(f"{self.root}/sim/trial", s.TrialEvent)
+        return Topic(f"{self.root}/sim/trial", s.TrialEvent, Delivery.EVENT)
 
     @property
     def sim_chair_motor(self) -> Topic[s.ChairMotorCommand]:

@@ -75,23 +75,42 @@ def test_simulated_match_in_containers() -> None:
         keys = Keys()
         with client("tcp/127.0.0.1:7447") as bus:
             outcomes: list[s.TrialEvent] = []
-            bus.subscribe(keys.trial_events, lambda m, k: outcomes.append(m) if m.outcome else None)
+            seen: list[str] = []  # every trial event and mode change, for the failure message
+            t0 = time.time()
+
+            def on_event(m: s.TrialEvent, k: str) -> None:
+                seen.append(f"{time.time() - t0:6.1f} s trial {m.trial} {m.kind.value} {m.outcome or ''} {m.detail}")
+                if m.outcome:
+                    outcomes.append(m)
+
+            bus.subscribe(keys.trial_events, on_event)
             expected = {keys.alive(v["service"], v["instance"]) for v in _services().values()}
             assert wait_for(lambda: expected <= set(bus.alive_now(keys.all_alive)), 120.0), (
                 sorted(expected - set(bus.alive_now(keys.all_alive))))
             modes: list[s.ModeState] = []
-            bus.subscribe(keys.mode, lambda m, k: modes.append(m))
+
+            def on_mode(m: s.ModeState, k: str) -> None:
+                if not modes or (modes[-1].mode, modes[-1].reason) != (m.mode, m.reason):
+                    seen.append(f"{time.time() - t0:6.1f} s mode {m.mode.value} by {m.source}: {m.reason}")
+                modes.append(m)
+
+            bus.subscribe(keys.mode, on_mode)
 
             def operator() -> bool:
                 """Ask for autonomy whenever the robot is not autonomous (as esther sim does)."""
                 if len(outcomes) >= 3:
                     return True
                 if not modes or modes[-1].mode != s.RobotMode.AUTONOMOUS:
-                    bus.query(keys.mode_request, s.ModeRequest(stamp=time.time(), mode=s.RobotMode.AUTONOMOUS,
-                                                               requester="ops"), timeout_s=5.0)
+                    replies = bus.query(keys.mode_request, s.ModeRequest(
+                        stamp=time.time(), mode=s.RobotMode.AUTONOMOUS, requester="ops"), timeout_s=5.0)
+                    if not any(r.accepted for r in replies):
+                        why = "; ".join(r.reason for r in replies) or "no reply"
+                        seen.append(f"{time.time() - t0:6.1f} s autonomy not granted: {why}")
                 return False
 
-            assert wait_for(operator, 400.0, every_s=2.0), f"{len(outcomes)} trials ended"
+            if not wait_for(operator, 400.0, every_s=2.0):
+                pytest.fail(f"{len(outcomes)} trials ended in 400 s\n" + "\n".join(seen[-80:])
+                            + _logs(compose, env))
         def health() -> dict[str, str]:
             ps = _run(*compose, "ps", "--format", "json", env=env).stdout
             rows = [json.loads(line) for line in ps.splitlines() if line.strip()] \
@@ -103,6 +122,16 @@ def test_simulated_match_in_containers() -> None:
             {k: v for k, v in health().items() if v != "healthy"})
     finally:
         subprocess.run([*compose, "down", "--timeout", "10"], env=env, capture_output=True, check=False, cwd=ROOT)
+
+
+def _logs(compose: list[str], env: dict[str, str]) -> str:
+    """The last lines of the containers that decide whether balls are fed and played."""
+    out = []
+    for name in ("sim", "base_driver", "strategizer", "arm_driver", "fusion"):
+        r = subprocess.run([*compose, "logs", "--no-color", "--tail", "25", name], env=env, capture_output=True,
+                           text=True, check=False, cwd=ROOT, timeout=60)
+        out.append(f"\n--- {name} ---\n{r.stdout[-4000:]}{r.stderr[-1000:]}")
+    return "".join(out)
 
 
 def _services() -> dict[str, dict[str, str]]:

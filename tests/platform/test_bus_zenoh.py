@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 import random
 import threading
+import time
 
 import pytest
 from factories import examples
 from zenoh_helpers import client, router, spawn_echo, wait_for
 
 from esther_shared import schemas as s
-from esther_shared.keys import Keys, Service, Topic
+from esther_shared.keys import Delivery, Keys, Service, Topic
 
 K = Keys()
 DET = next(m for m in examples() if isinstance(m, s.BallDetection))
@@ -104,3 +105,35 @@ def test_ten_thousand_malformed_payloads_are_counted_and_never_crash(echo_stack)
     assert not echoes.is_set()  # nothing malformed was passed on
     bus.publisher(K.detection("rig9")).put(DET)  # and it still works
     assert echoes.wait(5.0)
+
+
+@pytest.mark.parametrize("delivery", [Delivery.EVENT, Delivery.SAFETY])
+def test_events_are_not_dropped_behind_a_congested_stream(delivery: Delivery) -> None:
+    """A slow receiver behind a flood of streams: the streams are dropped (they are superseded), every
+    event arrives. At zenoh's default (drop, data priority) a trial's outcome or a mode change went
+    with the streams: 2 of 50 events arrived in this test."""
+    with router() as endpoint, client(endpoint) as pub, client(endpoint) as sub:
+        got = {"stream": 0, "event": 0, "ping": 0}
+
+        def on(key: str, payload: bytes) -> None:
+            got["ping" if payload == b"ping" else key.rsplit("/", 1)[1]] += 1
+            time.sleep(0.0005)  # a receiver slower than the sender: the router's queue to it fills
+
+        sub.subscribe_raw(f"{K.root}/test/qos/*", on)
+        stream = pub._sender(f"{K.root}/test/qos/stream", Delivery.STREAM)
+        event = pub._sender(f"{K.root}/test/qos/event", delivery)
+        assert wait_for(lambda: (event(b"ping"), got["ping"] > 0)[1], 10.0)
+        blob = bytes(32_000)
+        for i in range(5000):
+            stream(blob)
+            if i % 100 == 0:
+                event(b"event")
+        assert wait_for(lambda: got["event"] == 50, 20.0), got
+        assert got["stream"] < 5000, got  # the link was congested: streams were dropped
+
+
+def test_topics_declare_their_delivery() -> None:
+    assert {t.key for t in K.catalogue() if t.delivery == Delivery.SAFETY} == {K.estop.key, K.estop_release.key}
+    events = {t.key for t in K.catalogue() if t.delivery == Delivery.EVENT}
+    assert {K.mode.key, K.trial_events.key, K.arm_command.key, K.stroke_plan.key, K.hit_plane.key} == events
+    assert K.detection("rig1").delivery == K.ball_prediction.delivery == Delivery.STREAM

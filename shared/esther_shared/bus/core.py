@@ -20,7 +20,7 @@ from typing import Any, Generic, TypeVar
 from pydantic import BaseModel
 
 from esther_shared.clock import Clock, WallClock
-from esther_shared.keys import Service, Topic
+from esther_shared.keys import Delivery, Service, Topic
 from esther_shared.scheduler import Scheduler
 from esther_shared.schemas import MessageError, TopicStats, decode, encode
 
@@ -227,7 +227,7 @@ class Publisher(Generic[T]):
     def __init__(self, bus: Bus, topic: Topic[T]) -> None:
         self.bus = bus
         self.topic = topic
-        self._send = bus._sender(topic.key)
+        self._send = bus._sender(topic.key, topic.delivery)
         self._send_obj = bus._object_sender(topic.key)
 
     def put(self, msg: T) -> None:
@@ -250,7 +250,7 @@ class Bus(ABC):
 
     # --- transport, implemented by subclasses
     @abstractmethod
-    def _sender(self, key: str) -> Callable[[bytes], None]: ...
+    def _sender(self, key: str, delivery: Delivery = Delivery.STREAM) -> Callable[[bytes], None]: ...
 
     def _object_sender(self, key: str) -> Callable[[BaseModel], None] | None:
         """A transport that can hand over the (immutable) message object itself, or None."""

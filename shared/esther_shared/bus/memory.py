@@ -17,7 +17,7 @@ from pydantic import BaseModel
 
 from esther_shared.bus.core import Bus, Payload, Subscription, Token, key_matches
 from esther_shared.clock import Clock
-from esther_shared.keys import Service
+from esther_shared.keys import Delivery, Service
 from esther_shared.scheduler import Scheduler
 from esther_shared.schemas import encode
 
@@ -112,7 +112,7 @@ class MemoryBus(Bus):
         self.name = name
         self._closers: list[Subscription | Token] = []
 
-    def _sender(self, key: str) -> Callable[[bytes], None]:
+    def _sender(self, key: str, delivery: Delivery = Delivery.STREAM) -> Callable[[bytes], None]:
         return lambda payload: self.net.send(self, key, payload)
 
     def _object_sender(self, key: str) -> Callable[[BaseModel], None] | None:

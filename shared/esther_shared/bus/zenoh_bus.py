@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from typing import Any
 
 import zenoh
 from pydantic import BaseModel
@@ -12,7 +13,7 @@ from pydantic import BaseModel
 from esther_shared.bus.core import Bus, Subscription, Token
 from esther_shared.bus.settings import BusSettings, RouterSettings
 from esther_shared.clock import Clock
-from esther_shared.keys import Service
+from esther_shared.keys import Delivery, Service
 from esther_shared.scheduler import Scheduler
 from esther_shared.schemas import encode
 
@@ -26,6 +27,16 @@ def _init_zenoh_logging() -> None:
         if not _initialised:
             zenoh.init_log_from_env_or("error")
             _initialised.append(True)
+
+
+# Each priority has its own transmission queue: events and the E-stop never wait behind (or are
+# dropped with) a full queue of streams. zenoh's defaults are the streams': data priority, drop.
+_QOS: dict[Delivery, dict[str, Any]] = {
+    Delivery.STREAM: {"congestion_control": zenoh.CongestionControl.DROP, "priority": zenoh.Priority.DATA},
+    Delivery.EVENT: {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.INTERACTIVE_HIGH},
+    Delivery.SAFETY: {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.REAL_TIME,
+                      "express": True},
+}
 
 
 class ZenohBus(Bus):
@@ -45,11 +56,11 @@ class ZenohBus(Bus):
         except Exception:
             return False
 
-    def _sender(self, key: str) -> Callable[[bytes], None]:
+    def _sender(self, key: str, delivery: Delivery = Delivery.STREAM) -> Callable[[bytes], None]:
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self._publishers[key] = self.session.declare_publisher(key)
+                pub = self._publishers[key] = self.session.declare_publisher(key, **_QOS[delivery])
         return pub.put
 
     def publish_raw(self, key: str, payload: bytes) -> None:
