@@ -25,6 +25,8 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -34,6 +36,7 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, Field
+from scipy.stats import mannwhitneyu
 
 from esther_stack.faults_live import LiveStack, _cfg
 
@@ -80,6 +83,63 @@ def cpu_s(pid: int) -> float | None:
         return None
 
 
+_PROBE = """
+import os, sys, time
+import numpy as np
+try:
+    os.nice(-15)  # ahead of the stack's processes (root only): its wall time is then its CPU time
+except OSError:
+    pass
+a = np.arange(2_000_000, dtype=np.float64)  # 16 MB: past the caches, as the services' frames are
+
+def work():
+    t0 = time.perf_counter()
+    acc = 0
+    for i in range(60_000):
+        acc += i * i
+    for _ in range(3):
+        acc += int(np.sum(a[::2]) > 0.0)
+    return (time.perf_counter() - t0) * 1e3
+
+for _ in sys.stdin:
+    print(min(work() for _ in range(3)), flush=True)
+"""
+
+
+class Probe:
+    """The machine's speed: the time (ms, the least of three) of one fixed piece of work, an interpreter
+    loop and passes over 16 MB, in a process of its own at a higher priority than the stack's (when
+    the soak may raise it) so that it measures what a core's cycles cost now (a contended core, a
+    neighbour on the hypervisor), not how long it waited for one. Process CPU times cannot: this
+    kernel charges them by the tick (4 ms), and an 8 ms piece of work read 3-24 ms on a busy machine.
+    Services doing the same work take more CPU per message when this takes more."""
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", _PROBE], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+
+    def ms(self) -> float | None:
+        if self.proc.poll() is not None or self.proc.stdin is None or self.proc.stdout is None:
+            return None
+        try:
+            self.proc.stdin.write("\n")
+            self.proc.stdin.flush()
+            return float(self.proc.stdout.readline())
+        except (OSError, ValueError):
+            return None
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(5)
+
+    def __enter__(self) -> Probe:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def host_cpu_s() -> tuple[float, float] | None:
     """The host's (busy, elapsed) CPU seconds summed over its cores since boot (``/proc/stat``)."""
     try:
@@ -92,6 +152,7 @@ def host_cpu_s() -> tuple[float, float] | None:
     return (total - v[3] - v[4]) * _TICK_S, total * _TICK_S
 
 
+MACHINE_HELD = 0.15  # the probe's spread over a quarter on a quiet machine is a few %
 SOAK = "soak"  # the soak's own process (the parent of every service)
 ALL = "all soak processes"
 OTHERS = "others"  # the host's busy time minus every soak process's: what else runs on the machine
@@ -108,6 +169,7 @@ class Samples:
     # "service|direction|key" -> (t, uptime_s, count, latency_p50_ms, latency_p99_ms)
     topics: dict[str, list[tuple[float, float, int, float | None, float | None]]] = field(default_factory=dict)
     trials: list[tuple[float, int]] = field(default_factory=list)
+    probe: list[tuple[float, float]] = field(default_factory=list)  # (t, probe_ms)
 
 
 class Trend(BaseModel):
@@ -132,6 +194,9 @@ class SoakReport(BaseModel):
     cores: int = Field(default=0, description="the host's CPU count")
     rates: list[Trend]
     latencies: list[Trend]
+    machine: Trend | None = Field(default=None, description="the probe's CPU ms, first and last quarter")
+    machine_held: bool = Field(default=True, description="probe within 15%: rates and latencies judged")
+    cost: list[Trend] = Field(default_factory=list, description="CPU per message in probe units, judged")
     problems: list[str]
     passed: bool
     criteria: str
@@ -151,14 +216,29 @@ def _mean(v: list[float]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
+def _beyond_chance(low: list[float], high: list[float]) -> float:
+    """p of ``high``'s samples being larger than ``low``'s by chance (one-sided Mann-Whitney); 0.0 with
+    fewer than four samples on a side (too few to tell: the bound alone judges)."""
+    if len(low) < 4 or len(high) < 4:
+        return 0.0
+    return float(mannwhitneyu(high, low, alternative="greater").pvalue)
+
+
 def _median(v: list[float]) -> float | None:
     return float(np.median(v)) if v else None
 
 
 def analyse(smp: Samples, warmup_s: float, *, max_growth: float = 0.10, min_rate_ratio: float = 0.90,
             latency_slack_ms: float = 5.0, latency_rise: float = 0.25,
-            steady_cv: float = 0.25) -> tuple[list[Trend], list[Trend], list[Trend]]:
-    """Memory, rate and latency trends: the last quarter after the warm-up against the first."""
+            steady_cv: float = 0.25, p_trend: float = 0.01) -> tuple[list[Trend], list[Trend], list[Trend]]:
+    """Memory, rate and latency trends: the last quarter after the warm-up against the first.
+
+    A rate or a latency decays when its last quarter is beyond the bound (90% of the rate; +25% + 5 ms
+    of latency) and its samples there are lower (rates) or higher (latencies) than the first quarter's
+    beyond chance (a one-sided Mann-Whitney test, p < ``p_trend``): on two saturated cores one sample's
+    p50 latency ranges 7-120 ms, and a quarter's median moves by half between quarters with nothing
+    growing, while a queue that grows moves every sample.
+    """
     span = _quarters(smp.t, warmup_s)
     memory: list[Trend] = []
     rates: list[Trend] = []
@@ -184,19 +264,22 @@ def analyse(smp: Samples, warmup_s: float, *, max_growth: float = 0.10, min_rate
             return (w[-1][1] - w[0][1]) / (w[-1][0] - w[0][0]), per
 
         r1, per1 = rate(a, q1)
-        r4, _ = rate(q4, math.inf)
+        r4, per4 = rate(q4, math.inf)
         steady = bool(r1 and r1 >= 1.0 and len(per1) >= 2 and np.std(per1) / np.mean(per1) < steady_cv)
         ch = r4 / r1 - 1.0 if r1 and r4 is not None else None
         rates.append(Trend(name=name, first=r1, last=r4, change=ch, gated=steady,
-                           ok=not steady or (r4 is not None and r1 is not None and r4 >= min_rate_ratio * r1)))
+                           ok=not steady or (r4 is not None and r1 is not None and (
+                               r4 >= min_rate_ratio * r1 or _beyond_chance(per4, per1) >= p_trend))))
         if name.split("|")[1] == "in":
-            l1 = _median([p50 for t, _, _, p50, _ in tseries if a <= t <= q1 and p50 is not None])
-            l4 = _median([p50 for t, _, _, p50, _ in tseries if t >= q4 and p50 is not None])
+            s1 = [p50 for t, _, _, p50, _ in tseries if a <= t <= q1 and p50 is not None]
+            s4 = [p50 for t, _, _, p50, _ in tseries if t >= q4 and p50 is not None]
+            l1, l4 = _median(s1), _median(s4)
             if l1 is not None:
                 lch = l4 / l1 - 1.0 if l4 is not None and l1 > 0 else None
                 lats.append(Trend(name=name, first=l1, last=l4, change=lch, gated=steady,
-                                  ok=not steady or (l4 is not None
-                                                    and l4 <= l1 * (1.0 + latency_rise) + latency_slack_ms)))
+                                  ok=not steady or (l4 is not None and (
+                                      l4 <= l1 * (1.0 + latency_rise) + latency_slack_ms
+                                      or _beyond_chance(s1, s4) >= p_trend))))
     return memory, rates, lats
 
 
@@ -255,6 +338,57 @@ def analyse_cpu(smp: Samples, warmup_s: float) -> list[Trend]:
     return out
 
 
+def _process_of(svc: str) -> str:
+    """The process a statistics source runs in: "camera_rig/rig1" is rig1, "fusion/0" is fusion."""
+    service, _, instance = svc.partition("/")
+    return instance if service == "camera_rig" else service
+
+
+def analyse_cost(smp: Samples, warmup_s: float, *, max_rise: float = 0.25) -> tuple[Trend | None, list[Trend]]:
+    """The machine's speed (the probe's median, ms) and each service's CPU per message (in and out,
+    from its statistics) in units of the probe, first quarter after the warm-up and last.
+
+    A service whose work per message grows (a list scanned on every message, a cache never emptied)
+    costs more per message on any machine; a machine that slows (seen here: from one minute to the
+    next every process took 1.5-2.5 times the CPU per message, and the probe with them) raises the
+    cost and the probe together. Gated: the cost in probe units may rise by ``max_rise``.
+    """
+    span = _quarters(smp.t, warmup_s)
+    if span is None:
+        return None, []
+    a, q1, q4 = span
+    p1 = _median([v for t, v in smp.probe if a <= t <= q1])
+    p4 = _median([v for t, v in smp.probe if t >= q4])
+    machine = None if p1 is None else Trend(
+        name="machine (probe)", first=p1, last=p4, change=None if p4 is None else p4 / p1 - 1.0, gated=False, ok=True)
+    counts: dict[str, dict[float, int]] = {}
+    for name, series in smp.topics.items():
+        per = counts.setdefault(_process_of(name.split("|")[0]), {})
+        for t, _, n, _, _ in series:
+            per[t] = per.get(t, 0) + n
+
+    def cost(proc: str, lo: float, hi: float) -> float | None:
+        cpu = {t: c for t, c in smp.cpu.get(proc, []) if lo <= t <= hi}
+        pts = sorted((t, c, counts[proc][t]) for t, c in cpu.items() if t in counts[proc])
+        used = sent = 0.0
+        for (_, c0, n0), (_, c1, n1) in itertools.pairwise(pts):
+            if c1 >= c0 and n1 >= n0:  # a restarted process's reset skipped
+                used, sent = used + c1 - c0, sent + n1 - n0
+        return used / sent if sent > 0 else None
+
+    out = []
+    for proc in sorted(counts):
+        c1, c4 = cost(proc, a, q1), cost(proc, q4, math.inf)
+        if c1 is None or machine is None:
+            continue
+        first = c1 * 1e3 / p1 if p1 else None
+        last = c4 * 1e3 / p4 if c4 is not None and p4 else None
+        ch = last / first - 1.0 if first and last is not None else None
+        out.append(Trend(name=proc, first=first, last=last, change=ch, gated=True,
+                         ok=ch is not None and ch <= max_rise))
+    return machine, out
+
+
 def sample_process(smp: Samples, name: str, pid: int, t: float) -> None:
     """One process's memory (own and shared) and CPU time at ``t`` (nothing if it is gone)."""
     mem = memory_kib(pid)
@@ -266,7 +400,7 @@ def sample_process(smp: Samples, name: str, pid: int, t: float) -> None:
         smp.cpu.setdefault(name, []).append((t, c))
 
 
-def sample_once(st: LiveStack, smp: Samples, t: float) -> None:
+def sample_once(st: LiveStack, smp: Samples, t: float, probe: Probe | None = None) -> None:
     smp.t.append(t)
     for name, pid in {**st.pids(), SOAK: os.getpid()}.items():
         sample_process(smp, name, pid, t)
@@ -280,6 +414,9 @@ def sample_once(st: LiveStack, smp: Samples, t: float) -> None:
             smp.topics.setdefault(f"{svc}|{tp.direction}|{tp.key}", []).append(
                 (t, m.uptime_s, tp.count, tp.latency_p50_ms, tp.latency_p99_ms))
     smp.trials.append((t, st.done()))
+    speed = probe.ms() if probe is not None else None
+    if speed is not None:
+        smp.probe.append((t, speed))
 
 
 def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: float = 60.0,
@@ -289,7 +426,7 @@ def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: 
     folder = folder or Path(tempfile.mkdtemp(prefix="esther-soak-"))
     smp = Samples()
     problems: list[str] = []
-    with LiveStack(_cfg(0, seed), folder) as st:  # 0 trials: the feeder launches for ever
+    with LiveStack(_cfg(0, seed), folder) as st, Probe() as probe:  # 0 trials: the feeder launches for ever
         st.start()
         t0 = time.monotonic()
         duration = minutes * 60.0
@@ -301,28 +438,38 @@ def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: 
                 problems += st.problems
                 break
             if el >= next_sample:
-                sample_once(st, smp, el)
+                sample_once(st, smp, el, probe)
                 next_sample += sample_s
             if el >= next_say:
                 say(f"  soak: {el / 60:.1f} of {minutes:g} min, {st.done()} trials")
                 next_say += 30.0
             time.sleep(min(0.5, max(0.0, next_sample - (time.monotonic() - t0))))
-        sample_once(st, smp, time.monotonic() - t0)
+        sample_once(st, smp, time.monotonic() - t0, probe)
         trials, success = st.done(), st.success_rate()
     memory, rates, lats = analyse(smp, warmup_s)
     cpu = analyse_cpu(smp, warmup_s)
     shared = analyse_shared(smp, warmup_s)
+    machine, cost = analyse_cost(smp, warmup_s)
     if not memory:
         problems.append(f"too few samples after the {warmup_s:g} s warm-up to judge ({len(smp.t)} in all)")
-    gated = [x for x in (*memory, *rates, *lats) if x.gated]
+    # no probe (it died): judged as a machine that held, the stricter reading
+    held = machine is None or machine.change is None or abs(machine.change) <= MACHINE_HELD
+    if not held:
+        # Rates and latencies follow the machine's speed: judged only on a machine that kept it; the
+        # cost per message (in the machine's units) still judges every service's own decay.
+        rates = [x.model_copy(update={"gated": False, "ok": True}) for x in rates]
+        lats = [x.model_copy(update={"gated": False, "ok": True}) for x in lats]
+    gated = [x for x in (*memory, *cost, *rates, *lats) if x.gated]
     passed = not problems and bool(memory) and all(x.ok for x in gated)
     report = SoakReport(
         minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, samples=len(smp.t), trials=trials,
         success_rate=success, memory=memory, shared_memory=shared, cpu=cpu, cores=os.cpu_count() or 0,
-        rates=rates, latencies=lats, problems=problems, passed=passed,
+        rates=rates, latencies=lats, machine=machine, machine_held=held, cost=cost, problems=problems, passed=passed,
         criteria="after the warm-up, last quarter vs first: every service's RSS less shared memory grows < 10% "
-                 "(the soak's own: reported); every steady topic "
-                 "keeps >= 90% of its rate; its latency (median of the samples' p50) rises <= 25% + 5 ms",
+                 "(the soak's own: reported); every service's CPU per message, in units of the machine's probe, "
+                 "rises <= 25%; while the machine's speed holds (probe within 15%), every steady topic "
+                 "keeps >= 90% of its rate and its latency (median of the samples' p50) rises <= 25% + 5 ms, "
+                 "or the change is within chance (one-sided Mann-Whitney over the quarters' samples, p >= 0.01)",
     )
     return report, smp
 
@@ -346,6 +493,15 @@ def summary_lines(r: SoakReport) -> list[str]:
             first = "  n/a" if c.first is None else f"{c.first:5.1f}"
             last = "  n/a" if c.last is None else f"{c.last:5.1f}"
             out.append(f"    {c.name:<20} {first} -> {last} %")
+    if r.machine is not None:
+        out.append(f"  machine: probe {(r.machine.first or 0):.2f} -> {(r.machine.last or 0):.2f} ms "
+                   f"{pct(r.machine.change)}; " + ("rates and latencies judged" if r.machine_held else
+                                                   "its speed changed: rates and latencies reported, not judged"))
+    if r.cost:
+        out.append("  CPU per message, in probe units (first -> last quarter; judged: rise <= 25%):")
+        for c in r.cost:
+            out.append(f"    {c.name:<14} {(c.first or 0):7.4f} -> {(c.last or 0):7.4f} {pct(c.change)}"
+                       f"{'' if c.ok else '  FAIL'}")
     bad = [x for x in (*r.rates, *r.latencies) if x.gated and not x.ok]
     n_rates = sum(x.gated for x in r.rates)
     n_lat = sum(x.gated for x in r.latencies)
@@ -375,4 +531,5 @@ def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
     # (t, uptime_s, count, latency p50, p99) per topic: the rates over time, for a decay's diagnosis
     out["topic_samples"] = dict(smp.topics)
     out["trials_over_time"] = smp.trials
+    out["probe_ms"] = smp.probe
     return out

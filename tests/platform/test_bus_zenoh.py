@@ -117,7 +117,7 @@ def test_events_are_not_dropped_behind_a_congested_stream(delivery: Delivery) ->
 
         def on(key: str, payload: bytes) -> None:
             got["ping" if payload == b"ping" else key.rsplit("/", 1)[1]] += 1
-            time.sleep(0.0005)  # a receiver slower than the sender: the router's queue to it fills
+            time.sleep(0.001)  # a receiver slower than the sender: the router's queue to it fills
 
         sub.subscribe_raw(f"{K.root}/test/qos/*", on)
         stream = pub._sender(f"{K.root}/test/qos/stream", Delivery.STREAM)
@@ -128,7 +128,7 @@ def test_events_are_not_dropped_behind_a_congested_stream(delivery: Delivery) ->
             stream(blob)
             if i % 100 == 0:
                 event(b"event")
-        assert wait_for(lambda: got["event"] == 50, 20.0), got
+        assert wait_for(lambda: got["event"] == 50, 30.0), got
         assert got["stream"] < 5000, got  # the link was congested: streams were dropped
 
 

@@ -20,8 +20,10 @@ from esther_stack.soak import (
     HOST,
     OTHERS,
     SOAK,
+    Probe,
     Samples,
     analyse,
+    analyse_cost,
     analyse_cpu,
     analyse_shared,
     cpu_s,
@@ -61,6 +63,61 @@ def test_judging_passes_a_flat_run_and_fails_growth_and_decay() -> None:
     assert not next(r for r in rates if r.gated).ok
     _, _, lats = analyse(_samples(0.0, 0.0, 12.0), warmup_s=20.0)  # a queue growing: +12 ms over the run
     assert not next(x for x in lats if x.gated).ok
+
+
+def test_latency_noise_is_not_a_decay_but_a_growing_queue_is() -> None:
+    """Per-sample p50 latencies as a saturated two-core machine gave them (7-120 ms, the quarters'
+    medians 27 -> 41 ms with nothing growing): within chance. A queue growing 1 ms a sample is not."""
+    rng = np.random.default_rng(3)
+
+    def run(growth_ms: float) -> bool:
+        smp = _samples(0.0, 0.0, 0.0)
+        series = smp.topics["fusion/0|in|k/state"]
+        for i, (t, up, n, _, p99) in enumerate(series):
+            noisy = float(rng.choice([10.0, 20.0, 30.0, 60.0, 90.0])) + growth_ms * i
+            series[i] = (t, up, n, noisy, p99)
+        _, _, lats = analyse(smp, warmup_s=20.0)
+        return next(x for x in lats if x.gated).ok
+
+    assert sum(run(0.0) for _ in range(20)) >= 19
+    assert not any(run(4.0) for _ in range(5))
+
+
+def _costs(slowdown: float, own_growth: float) -> Samples:
+    """A 100 Hz service whose CPU per message is 0.3 ms, times the machine's slowdown and its own growth
+    (both a step halfway, as the machine's was), with the probe slowing with the machine."""
+    smp = Samples()
+    cpu = 0.0
+    for i in range(40):
+        t = 5.0 * i
+        f = 1.0 if i >= 20 else 0.0
+        smp.t.append(t)
+        cpu += 500 * 0.3e-3 * (1 + (slowdown - 1) * f) * (1 + own_growth * f)
+        smp.cpu.setdefault("fusion", []).append((t, cpu))
+        smp.topics.setdefault("fusion/0|in|k/det", []).append((t, t, 500 * i, 1.0, 2.0))
+        smp.probe.append((t, 8.0 * (1 + (slowdown - 1) * f)))
+    return smp
+
+
+def test_cost_per_message_follows_the_service_not_the_machine() -> None:
+    machine, cost = analyse_cost(_costs(1.0, 0.0), warmup_s=20.0)
+    assert machine is not None and abs(machine.change or 0.0) < 0.01
+    assert [c.name for c in cost] == ["fusion"] and cost[0].ok and cost[0].first == pytest.approx(0.3 / 8.0)
+    machine, cost = analyse_cost(_costs(1.6, 0.0), warmup_s=20.0)  # the machine slows: every cost with it
+    assert machine is not None and machine.change == pytest.approx(0.6, abs=0.05) and cost[0].ok
+    _, cost = analyse_cost(_costs(1.0, 0.5), warmup_s=20.0)  # the service's own work per message grows
+    assert not cost[0].ok and cost[0].change == pytest.approx(0.5, abs=0.05)
+    _, cost = analyse_cost(_costs(1.6, 0.5), warmup_s=20.0)  # and on a slowing machine too
+    assert not cost[0].ok
+
+
+def test_the_probe_answers_each_sample_and_goes_with_the_soak() -> None:
+    with Probe() as probe:
+        got = [probe.ms() for _ in range(3)]
+        pid = probe.proc.pid
+    assert all(v is not None and 0.1 < v < 10_000.0 for v in got), got
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    assert probe.ms() is None  # a probe that is gone reads nothing, and the soak samples on
 
 
 def test_rss_of_this_process() -> None:
@@ -179,9 +236,6 @@ def test_short_soak_measures_every_service(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="issue 10: of three fresh-clone runs on 2 cores one passed, one failed the "
-                   "latency gate (the soak alone keeps both cores busy: whatever else runs takes from it, see "
-                   "its CPU lines), one found the strategizer's RSS +19% (a zenoh pool mapped, now left out)")
 def test_five_minute_soak(tmp_path: Path) -> None:
     out = tmp_path / "soak.json"
     r = subprocess.run([sys.executable, "-m", "esther_stack", "bench", "soak", "--minutes", "5", "--json", str(out),
