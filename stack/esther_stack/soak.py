@@ -9,15 +9,19 @@ every service's memory and its statistics are sampled; memory growth and rate/la
   rest of the host's ("others": every process outside the soak). Reported, not judged: it says
   whether a decay is a process's own demand growing or the machine's others taking the cores;
 - rates: each topic's message count from the services' statistics topics, as count/uptime between
-  samples (exact, unlike a one-second window); latencies: each input's p50/p99 of its last window.
+  samples (exact, unlike a one-second window); latencies: each input's p50/p99 of its last window;
+- the machine's speed: a probe (:class:`Probe`) times one fixed piece of work at every sample.
 
 After the warm-up, the first and the last quarter of the samples are compared: memory must grow by
-less than ``max_growth`` (10%) in every service; every steady topic (periodic: its rate varies by less
-than 25% between samples of the first quarter; ball-driven topics come in bursts and are only
-reported) must keep at least 90% of its rate, and its latency (the median over the quarter of each sample's
-p50) may rise by at most ``latency_rise`` (25%) plus ``latency_slack_ms`` (5 ms). On two cores shared by
-twelve processes a clean five-minute run moved some 7 ms medians to 10 ms between its quarters (the
-IMU to the base driver, the truth to a rig); a decay, a queue that grows, goes on growing past that.
+less than ``max_growth`` (10%) in every service; every service's CPU per message (its statistics'
+counts, in and out), in units of the probe, may rise by at most 25%: work per message that grows is
+a decay on any machine. While the machine's speed holds (the probe's median within 15%), every
+steady topic (periodic: its rate varies by less than 25% between samples of the first quarter;
+ball-driven topics come in bursts and are only reported) must keep at least 90% of its rate, and its
+latency (the median over the quarter of each sample's p50) may rise by at most ``latency_rise`` (25%)
+plus ``latency_slack_ms`` (5 ms), unless the change is within chance (one-sided Mann-Whitney over the
+quarters' samples, p >= 0.01). On two cores shared by twelve processes one sample's p50 ranges 7-120
+ms and a quarter's median moved 27 -> 41 ms with nothing growing; a queue that grows moves every sample.
 """
 
 from __future__ import annotations
@@ -152,7 +156,7 @@ def host_cpu_s() -> tuple[float, float] | None:
     return (total - v[3] - v[4]) * _TICK_S, total * _TICK_S
 
 
-MACHINE_HELD = 0.15  # the probe's spread over a quarter on a quiet machine is a few %
+MACHINE_HELD = 0.15  # a 5-minute run's quarters on a machine that held: -1.1% (single samples 7-75 ms)
 SOAK = "soak"  # the soak's own process (the parent of every service)
 ALL = "all soak processes"
 OTHERS = "others"  # the host's busy time minus every soak process's: what else runs on the machine
@@ -194,7 +198,7 @@ class SoakReport(BaseModel):
     cores: int = Field(default=0, description="the host's CPU count")
     rates: list[Trend]
     latencies: list[Trend]
-    machine: Trend | None = Field(default=None, description="the probe's CPU ms, first and last quarter")
+    machine: Trend | None = Field(default=None, description="the probe's ms (median), first and last quarter")
     machine_held: bool = Field(default=True, description="probe within 15%: rates and latencies judged")
     cost: list[Trend] = Field(default_factory=list, description="CPU per message in probe units, judged")
     problems: list[str]

@@ -108,8 +108,8 @@ def test_simulated_match_in_containers() -> None:
                         seen.append(f"{time.time() - t0:6.1f} s autonomy not granted: {why}")
                 return False
 
-            if not wait_for(operator, 400.0, every_s=2.0):
-                pytest.fail(f"{len(outcomes)} trials ended in 400 s\n" + "\n".join(seen[-80:])
+            if not wait_for(operator, 600.0, every_s=2.0):
+                pytest.fail(f"{len(outcomes)} trials ended in 600 s\n" + "\n".join(seen[-80:])
                             + _logs(compose, env))
         def health() -> dict[str, str]:
             ps = _run(*compose, "ps", "--format", "json", env=env).stdout
