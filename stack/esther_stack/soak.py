@@ -10,12 +10,13 @@ every service's memory and its statistics are sampled; memory growth and rate/la
   whether a decay is a process's own demand growing or the machine's others taking the cores;
 - rates: each topic's message count from the services' statistics topics, as count/uptime between
   samples (exact, unlike a one-second window); latencies: each input's p50/p99 of its last window;
-- the machine's speed: a probe (:class:`Probe`) times one fixed piece of work at every sample.
+- the machine's speed: each service's CPU per message (its statistics' counts, in and out), and their
+  median over the services, the work being the same all along.
 
 After the warm-up, the first and the last quarter of the samples are compared: memory must grow by
-less than ``max_growth`` (10%) in every service; every service's CPU per message (its statistics'
-counts, in and out), in units of the probe, may rise by at most 25%: work per message that grows is
-a decay on any machine. While the machine's speed holds (the probe's median within 15%), every
+less than ``max_growth`` (10%) in every service. Unless the machine slowed (the services' median CPU
+per message up by more than 15%: in one 5-minute run every process took 1.5-2.5 times the CPU per
+message from one minute to the next, the rigs' whose work per frame is fixed included), every
 steady topic (periodic: its rate varies by less than 25% between samples of the first quarter;
 ball-driven topics come in bursts and are only reported) must keep at least 90% of its rate, and its
 latency (the median over the quarter of each sample's p50) may rise by at most ``latency_rise`` (25%)
@@ -29,8 +30,6 @@ from __future__ import annotations
 import itertools
 import math
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -87,63 +86,6 @@ def cpu_s(pid: int) -> float | None:
         return None
 
 
-_PROBE = """
-import os, sys, time
-import numpy as np
-try:
-    os.nice(-15)  # ahead of the stack's processes (root only): its wall time is then its CPU time
-except OSError:
-    pass
-a = np.arange(2_000_000, dtype=np.float64)  # 16 MB: past the caches, as the services' frames are
-
-def work():
-    t0 = time.perf_counter()
-    acc = 0
-    for i in range(60_000):
-        acc += i * i
-    for _ in range(3):
-        acc += int(np.sum(a[::2]) > 0.0)
-    return (time.perf_counter() - t0) * 1e3
-
-for _ in sys.stdin:
-    print(min(work() for _ in range(3)), flush=True)
-"""
-
-
-class Probe:
-    """The machine's speed: the time (ms, the least of three) of one fixed piece of work, an interpreter
-    loop and passes over 16 MB, in a process of its own at a higher priority than the stack's (when
-    the soak may raise it) so that it measures what a core's cycles cost now (a contended core, a
-    neighbour on the hypervisor), not how long it waited for one. Process CPU times cannot: this
-    kernel charges them by the tick (4 ms), and an 8 ms piece of work read 3-24 ms on a busy machine.
-    Services doing the same work take more CPU per message when this takes more."""
-
-    def __init__(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", _PROBE], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True)
-
-    def ms(self) -> float | None:
-        if self.proc.poll() is not None or self.proc.stdin is None or self.proc.stdout is None:
-            return None
-        try:
-            self.proc.stdin.write("\n")
-            self.proc.stdin.flush()
-            return float(self.proc.stdout.readline())
-        except (OSError, ValueError):
-            return None
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(5)
-
-    def __enter__(self) -> Probe:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
 def host_cpu_s() -> tuple[float, float] | None:
     """The host's (busy, elapsed) CPU seconds summed over its cores since boot (``/proc/stat``)."""
     try:
@@ -156,7 +98,7 @@ def host_cpu_s() -> tuple[float, float] | None:
     return (total - v[3] - v[4]) * _TICK_S, total * _TICK_S
 
 
-MACHINE_HELD = 0.15  # a 5-minute run's quarters on a machine that held: -1.1% (single samples 7-75 ms)
+MACHINE_SLOWED = 0.15  # the median moved -2% and +4% in two 5-minute runs, -20% in the hour, +50% in a run that slowed
 SOAK = "soak"  # the soak's own process (the parent of every service)
 ALL = "all soak processes"
 OTHERS = "others"  # the host's busy time minus every soak process's: what else runs on the machine
@@ -173,7 +115,6 @@ class Samples:
     # "service|direction|key" -> (t, uptime_s, count, latency_p50_ms, latency_p99_ms)
     topics: dict[str, list[tuple[float, float, int, float | None, float | None]]] = field(default_factory=dict)
     trials: list[tuple[float, int]] = field(default_factory=list)
-    probe: list[tuple[float, float]] = field(default_factory=list)  # (t, probe_ms)
 
 
 class Trend(BaseModel):
@@ -198,9 +139,9 @@ class SoakReport(BaseModel):
     cores: int = Field(default=0, description="the host's CPU count")
     rates: list[Trend]
     latencies: list[Trend]
-    machine: Trend | None = Field(default=None, description="the probe's ms (median), first and last quarter")
-    machine_held: bool = Field(default=True, description="probe within 15%: rates and latencies judged")
-    cost: list[Trend] = Field(default_factory=list, description="CPU per message in probe units, judged")
+    machine: Trend | None = Field(default=None, description="the services' median CPU per message, last / first")
+    machine_held: bool = Field(default=True, description="not slowed by > 15%: rates and latencies judged")
+    cost: list[Trend] = Field(default_factory=list, description="each service's CPU us per message; reported")
     problems: list[str]
     passed: bool
     criteria: str
@@ -348,23 +289,21 @@ def _process_of(svc: str) -> str:
     return instance if service == "camera_rig" else service
 
 
-def analyse_cost(smp: Samples, warmup_s: float, *, max_rise: float = 0.25) -> tuple[Trend | None, list[Trend]]:
-    """The machine's speed (the probe's median, ms) and each service's CPU per message (in and out,
-    from its statistics) in units of the probe, first quarter after the warm-up and last.
+def analyse_cost(smp: Samples, warmup_s: float) -> tuple[Trend | None, list[Trend]]:
+    """Each service's CPU per message (us; in and out, from its statistics), first quarter after the
+    warm-up and last, and the machine's change: the median over the services of last / first.
 
-    A service whose work per message grows (a list scanned on every message, a cache never emptied)
-    costs more per message on any machine; a machine that slows (seen here: from one minute to the
-    next every process took 1.5-2.5 times the CPU per message, and the probe with them) raises the
-    cost and the probe together. Gated: the cost in probe units may rise by ``max_rise``.
+    The work per message is the same all along, so what moves every service's cost together is the
+    machine (a neighbour on the hypervisor, the cores' clocks). A probe of fixed work timed beside the
+    stack could not tell: at a higher priority it still read 7-75 ms for 6.4 ms of work, its wall time
+    following the load, and process CPU times are charged by the tick here (an 8 ms probe read 3-24 ms).
+    A decay in one service shows in its own rates and latencies; one shared by every service at once
+    would be read as the machine (memory is judged whatever the machine).
     """
     span = _quarters(smp.t, warmup_s)
     if span is None:
         return None, []
     a, q1, q4 = span
-    p1 = _median([v for t, v in smp.probe if a <= t <= q1])
-    p4 = _median([v for t, v in smp.probe if t >= q4])
-    machine = None if p1 is None else Trend(
-        name="machine (probe)", first=p1, last=p4, change=None if p4 is None else p4 / p1 - 1.0, gated=False, ok=True)
     counts: dict[str, dict[float, int]] = {}
     for name, series in smp.topics.items():
         per = counts.setdefault(_process_of(name.split("|")[0]), {})
@@ -378,19 +317,20 @@ def analyse_cost(smp: Samples, warmup_s: float, *, max_rise: float = 0.25) -> tu
         for (_, c0, n0), (_, c1, n1) in itertools.pairwise(pts):
             if c1 >= c0 and n1 >= n0:  # a restarted process's reset skipped
                 used, sent = used + c1 - c0, sent + n1 - n0
-        return used / sent if sent > 0 else None
+        return 1e6 * used / sent if sent > 0 else None
 
     out = []
     for proc in sorted(counts):
         c1, c4 = cost(proc, a, q1), cost(proc, q4, math.inf)
-        if c1 is None or machine is None:
+        if c1 is None:
             continue
-        first = c1 * 1e3 / p1 if p1 else None
-        last = c4 * 1e3 / p4 if c4 is not None and p4 else None
-        ch = last / first - 1.0 if first and last is not None else None
-        out.append(Trend(name=proc, first=first, last=last, change=ch, gated=True,
-                         ok=ch is not None and ch <= max_rise))
-    return machine, out
+        ch = c4 / c1 - 1.0 if c1 and c4 is not None else None
+        out.append(Trend(name=proc, first=c1, last=c4, change=ch, gated=False, ok=True))
+    changes = [c.change for c in out if c.change is not None]
+    if not changes:
+        return None, out
+    m = float(np.median(changes))
+    return Trend(name="machine", first=1.0, last=1.0 + m, change=m, gated=False, ok=True), out
 
 
 def sample_process(smp: Samples, name: str, pid: int, t: float) -> None:
@@ -404,7 +344,7 @@ def sample_process(smp: Samples, name: str, pid: int, t: float) -> None:
         smp.cpu.setdefault(name, []).append((t, c))
 
 
-def sample_once(st: LiveStack, smp: Samples, t: float, probe: Probe | None = None) -> None:
+def sample_once(st: LiveStack, smp: Samples, t: float) -> None:
     smp.t.append(t)
     for name, pid in {**st.pids(), SOAK: os.getpid()}.items():
         sample_process(smp, name, pid, t)
@@ -418,9 +358,6 @@ def sample_once(st: LiveStack, smp: Samples, t: float, probe: Probe | None = Non
             smp.topics.setdefault(f"{svc}|{tp.direction}|{tp.key}", []).append(
                 (t, m.uptime_s, tp.count, tp.latency_p50_ms, tp.latency_p99_ms))
     smp.trials.append((t, st.done()))
-    speed = probe.ms() if probe is not None else None
-    if speed is not None:
-        smp.probe.append((t, speed))
 
 
 def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: float = 60.0,
@@ -430,7 +367,7 @@ def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: 
     folder = folder or Path(tempfile.mkdtemp(prefix="esther-soak-"))
     smp = Samples()
     problems: list[str] = []
-    with LiveStack(_cfg(0, seed), folder) as st, Probe() as probe:  # 0 trials: the feeder launches for ever
+    with LiveStack(_cfg(0, seed), folder) as st:  # 0 trials: the feeder launches for ever
         st.start()
         t0 = time.monotonic()
         duration = minutes * 60.0
@@ -442,40 +379,62 @@ def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: 
                 problems += st.problems
                 break
             if el >= next_sample:
-                sample_once(st, smp, el, probe)
+                sample_once(st, smp, el)
                 next_sample += sample_s
             if el >= next_say:
                 say(f"  soak: {el / 60:.1f} of {minutes:g} min, {st.done()} trials")
                 next_say += 30.0
             time.sleep(min(0.5, max(0.0, next_sample - (time.monotonic() - t0))))
-        sample_once(st, smp, time.monotonic() - t0, probe)
+        sample_once(st, smp, time.monotonic() - t0)
         trials, success = st.done(), st.success_rate()
+    return judge(smp, minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, trials=trials, success_rate=success,
+                 problems=problems), smp
+
+
+def judge(smp: Samples, *, minutes: float, warmup_s: float, sample_s: float, trials: int,
+          success_rate: float | None, problems: list[str]) -> SoakReport:
+    """The report on a run's samples (a live run's, or a saved run's: :func:`samples_from_json`)."""
+    problems = list(problems)
     memory, rates, lats = analyse(smp, warmup_s)
     cpu = analyse_cpu(smp, warmup_s)
     shared = analyse_shared(smp, warmup_s)
     machine, cost = analyse_cost(smp, warmup_s)
     if not memory:
         problems.append(f"too few samples after the {warmup_s:g} s warm-up to judge ({len(smp.t)} in all)")
-    # no probe (it died): judged as a machine that held, the stricter reading
-    held = machine is None or machine.change is None or abs(machine.change) <= MACHINE_HELD
+    held = machine is None or machine.change is None or machine.change <= MACHINE_SLOWED
     if not held:
-        # Rates and latencies follow the machine's speed: judged only on a machine that kept it; the
-        # cost per message (in the machine's units) still judges every service's own decay.
+        # A slower machine lowers every rate and lengthens every latency: they are reported, not judged
+        # (a faster one excuses nothing).
         rates = [x.model_copy(update={"gated": False, "ok": True}) for x in rates]
         lats = [x.model_copy(update={"gated": False, "ok": True}) for x in lats]
-    gated = [x for x in (*memory, *cost, *rates, *lats) if x.gated]
+    gated = [x for x in (*memory, *rates, *lats) if x.gated]
     passed = not problems and bool(memory) and all(x.ok for x in gated)
-    report = SoakReport(
+    return SoakReport(
         minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, samples=len(smp.t), trials=trials,
-        success_rate=success, memory=memory, shared_memory=shared, cpu=cpu, cores=os.cpu_count() or 0,
+        success_rate=success_rate, memory=memory, shared_memory=shared, cpu=cpu, cores=os.cpu_count() or 0,
         rates=rates, latencies=lats, machine=machine, machine_held=held, cost=cost, problems=problems, passed=passed,
         criteria="after the warm-up, last quarter vs first: every service's RSS less shared memory grows < 10% "
-                 "(the soak's own: reported); every service's CPU per message, in units of the machine's probe, "
-                 "rises <= 25%; while the machine's speed holds (probe within 15%), every steady topic "
+                 "(the soak's own: reported); unless the machine slowed (the services' median CPU per message up "
+                 "> 15%), every steady topic "
                  "keeps >= 90% of its rate and its latency (median of the samples' p50) rises <= 25% + 5 ms, "
                  "or the change is within chance (one-sided Mann-Whitney over the quarters' samples, p >= 0.01)",
     )
-    return report, smp
+
+
+def samples_from_json(d: dict[str, Any]) -> Samples:
+    """A saved run's samples (``--json``'s file), to judge them again."""
+    def rows(v: Any) -> list[Any]:
+        return [tuple(x) for x in v]
+
+    smp = Samples()
+    smp.t = [float(x) for x in d["sample_t"]] if "sample_t" in d else [float(h[0]) for h in d["host_cpu_s"]]
+    smp.rss = {k: rows(v) for k, v in d["rss_kib"].items()}
+    smp.shmem = {k: rows(v) for k, v in d.get("shmem_kib", {}).items()}
+    smp.cpu = {k: rows(v) for k, v in d["cpu_s"].items()}
+    smp.host = rows(d.get("host_cpu_s", []))
+    smp.topics = {k: rows(v) for k, v in d["topic_samples"].items()}
+    smp.trials = rows(d.get("trials_over_time", []))
+    return smp
 
 
 def summary_lines(r: SoakReport) -> list[str]:
@@ -498,14 +457,13 @@ def summary_lines(r: SoakReport) -> list[str]:
             last = "  n/a" if c.last is None else f"{c.last:5.1f}"
             out.append(f"    {c.name:<20} {first} -> {last} %")
     if r.machine is not None:
-        out.append(f"  machine: probe {(r.machine.first or 0):.2f} -> {(r.machine.last or 0):.2f} ms "
-                   f"{pct(r.machine.change)}; " + ("rates and latencies judged" if r.machine_held else
-                                                   "its speed changed: rates and latencies reported, not judged"))
+        out.append(f"  machine: the services' CPU per message {pct(r.machine.change)} (median); "
+                   + ("rates and latencies judged" if r.machine_held else
+                      "it slowed: rates and latencies reported, not judged"))
     if r.cost:
-        out.append("  CPU per message, in probe units (first -> last quarter; judged: rise <= 25%):")
+        out.append("  CPU per message (us, first -> last quarter; reported):")
         for c in r.cost:
-            out.append(f"    {c.name:<14} {(c.first or 0):7.4f} -> {(c.last or 0):7.4f} {pct(c.change)}"
-                       f"{'' if c.ok else '  FAIL'}")
+            out.append(f"    {c.name:<14} {(c.first or 0):7.1f} -> {(c.last or 0):7.1f} {pct(c.change)}")
     bad = [x for x in (*r.rates, *r.latencies) if x.gated and not x.ok]
     n_rates = sum(x.gated for x in r.rates)
     n_lat = sum(x.gated for x in r.latencies)
@@ -535,5 +493,5 @@ def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
     # (t, uptime_s, count, latency p50, p99) per topic: the rates over time, for a decay's diagnosis
     out["topic_samples"] = dict(smp.topics)
     out["trials_over_time"] = smp.trials
-    out["probe_ms"] = smp.probe
+    out["sample_t"] = smp.t
     return out

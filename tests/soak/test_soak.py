@@ -20,7 +20,6 @@ from esther_stack.soak import (
     HOST,
     OTHERS,
     SOAK,
-    Probe,
     Samples,
     analyse,
     analyse_cost,
@@ -28,10 +27,13 @@ from esther_stack.soak import (
     analyse_shared,
     cpu_s,
     host_cpu_s,
+    judge,
     memory_kib,
+    report_json,
     rss_kib,
     run_soak,
     sample_process,
+    samples_from_json,
     summary_lines,
 )
 
@@ -84,40 +86,32 @@ def test_latency_noise_is_not_a_decay_but_a_growing_queue_is() -> None:
 
 
 def _costs(slowdown: float, own_growth: float) -> Samples:
-    """A 100 Hz service whose CPU per message is 0.3 ms, times the machine's slowdown and its own growth
-    (both a step halfway, as the machine's was), with the probe slowing with the machine."""
+    """Three services at 100 Hz whose CPU per message is 0.3 ms, times the machine's slowdown (all of
+    them) and the fusion's own growth, both a step halfway, as the machine's was."""
     smp = Samples()
-    cpu = 0.0
+    cpu = {"fusion": 0.0, "sim": 0.0, "rig1": 0.0}
     for i in range(40):
         t = 5.0 * i
         f = 1.0 if i >= 20 else 0.0
         smp.t.append(t)
-        cpu += 500 * 0.3e-3 * (1 + (slowdown - 1) * f) * (1 + own_growth * f)
-        smp.cpu.setdefault("fusion", []).append((t, cpu))
-        smp.topics.setdefault("fusion/0|in|k/det", []).append((t, t, 500 * i, 1.0, 2.0))
-        smp.probe.append((t, 8.0 * (1 + (slowdown - 1) * f)))
+        for proc in list(cpu):
+            cpu[proc] += 500 * 0.3e-3 * (1 + (slowdown - 1) * f) * (1 + (own_growth * f if proc == "fusion" else 0))
+            smp.cpu.setdefault(proc, []).append((t, cpu[proc]))
+        for svc in ("fusion/0", "sim/0", "camera_rig/rig1"):
+            smp.topics.setdefault(f"{svc}|in|k/det", []).append((t, t, 500 * i, 1.0, 2.0))
     return smp
 
 
-def test_cost_per_message_follows_the_service_not_the_machine() -> None:
+def test_the_machine_is_what_moves_every_service_s_cost_per_message() -> None:
     machine, cost = analyse_cost(_costs(1.0, 0.0), warmup_s=20.0)
     assert machine is not None and abs(machine.change or 0.0) < 0.01
-    assert [c.name for c in cost] == ["fusion"] and cost[0].ok and cost[0].first == pytest.approx(0.3 / 8.0)
+    assert sorted(c.name for c in cost) == ["fusion", "rig1", "sim"]
+    assert all(c.first == pytest.approx(300.0) for c in cost)  # us per message
     machine, cost = analyse_cost(_costs(1.6, 0.0), warmup_s=20.0)  # the machine slows: every cost with it
-    assert machine is not None and machine.change == pytest.approx(0.6, abs=0.05) and cost[0].ok
-    _, cost = analyse_cost(_costs(1.0, 0.5), warmup_s=20.0)  # the service's own work per message grows
-    assert not cost[0].ok and cost[0].change == pytest.approx(0.5, abs=0.05)
-    _, cost = analyse_cost(_costs(1.6, 0.5), warmup_s=20.0)  # and on a slowing machine too
-    assert not cost[0].ok
-
-
-def test_the_probe_answers_each_sample_and_goes_with_the_soak() -> None:
-    with Probe() as probe:
-        got = [probe.ms() for _ in range(3)]
-        pid = probe.proc.pid
-    assert all(v is not None and 0.1 < v < 10_000.0 for v in got), got
-    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
-    assert probe.ms() is None  # a probe that is gone reads nothing, and the soak samples on
+    assert machine is not None and machine.change == pytest.approx(0.6, abs=0.05)
+    machine, cost = analyse_cost(_costs(1.0, 0.5), warmup_s=20.0)  # one service's own work per message grows
+    assert machine is not None and abs(machine.change or 0.0) < 0.01
+    assert next(c for c in cost if c.name == "fusion").change == pytest.approx(0.5, abs=0.05)
 
 
 def test_rss_of_this_process() -> None:
@@ -248,3 +242,27 @@ def test_five_minute_soak(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stdout + r.stderr[-2000:]
     assert got["passed"] and got["trials"] >= 10
     assert all(m["change"] < 0.10 for m in got["memory"])
+
+
+def test_a_saved_run_is_judged_again_by_the_cli(tmp_path: Path) -> None:
+    """`esther bench soak --judge FILE`: a run's samples, judged by this code's criteria."""
+    from typer.testing import CliRunner
+
+    import esther_stack.commands  # noqa: F401 - registers the bench commands
+    from esther_stack.cli import app
+
+    for growth, code in ((0.0, 0), (0.3, 1)):
+        smp = _samples(growth, 0.0, 0.0)
+        smp.cpu = _costs(1.0, 0.0).cpu
+        report = judge(smp, minutes=200 / 60, warmup_s=20.0, sample_s=5.0, trials=3, success_rate=1.0, problems=[])
+        saved = tmp_path / f"soak{code}.json"
+        saved.write_text(json.dumps(report_json(report, smp)))
+        again = judge(samples_from_json(json.loads(saved.read_text())), minutes=200 / 60, warmup_s=20.0,
+                      sample_s=5.0, trials=3, success_rate=1.0, problems=[])
+        assert again.model_dump() == report.model_dump()
+        r = CliRunner().invoke(app, ["bench", "soak", "--judge", str(saved)])
+        assert r.exit_code == code, r.output
+        assert ("PASS" if code == 0 else "FAIL") in r.output
+    (tmp_path / "bad.json").write_text("{}")
+    r = CliRunner().invoke(app, ["bench", "soak", "--judge", str(tmp_path / "bad.json")])
+    assert r.exit_code == 2 and "not a soak's --json file" in r.output
