@@ -160,6 +160,63 @@ def test_tracking_is_judged_against_the_reference_when_the_sample_was_taken() ->
         assert (c.status(now)[0] == s.ArmStatus.FAULT) == faults
 
 
+def _rest_of(k: wam.Knots, tau: float) -> wam.Knots:
+    """``k`` from ``tau`` on, as a trajectory of its own."""
+    q, qd, qdd = k.evaluate(tau)
+    later = k.t > tau
+    return wam.Knots(np.concatenate([[0.0], k.t[later] - tau]), np.vstack([q, k.q[later]]),
+                     np.vstack([qd, k.qd[later]]), np.vstack([qdd, k.qdd[later]]))
+
+
+def test_a_planner_re_planning_faster_than_its_lead_still_moves_the_arm() -> None:
+    """The strategizer sends a new plan every 10 ms, each starting 20 ms ahead on the previous one. Each
+    replaces the queued plans that start after it, not the one due before it: the arm follows the
+    chain from the first plan's start (a command replacing its predecessor before it started left the
+    arm holding while the plans moved on, and the next accepted one began 0.16 rad from the arm)."""
+    c = ready_core()
+    k = swing()
+    c.setpoint(0.0)
+    t, plan, sent = 0.0, 1, []
+    while t < 0.3:
+        start = round(t + 0.02, 6)
+        replan = k if plan == 1 else _rest_of(k, start - 0.02)
+        np.testing.assert_allclose(replan.q[0], c.reference(start)[0], atol=1e-9)
+        assert c.on_command(command(replan, start, t, plan_id=plan), t) == ""
+        for i in range(5):
+            sent.append(c.setpoint(t + 0.002 * (i + 1))[0])
+        t, plan = round(t + 0.01, 6), plan + 1
+    moved = np.array(sent)[:, 0] - Q0[0]
+    assert moved[-1] > 0.05  # the swing ran: 0.3 s into it, base yaw has moved
+    np.testing.assert_allclose(sent[-1], k.evaluate(0.3 - 0.02)[0], atol=1e-6)
+    assert c.status(0.3)[0] == s.ArmStatus.EXECUTING
+
+
+def test_a_sample_from_before_a_new_plan_is_judged_on_the_reference_sent_then() -> None:
+    """palm_yaw at 20 rad/s; a sample taken 15 ms before a new plan took over arrives after it did. On the
+    reference sent at its time it is on track; on the new plan's first point (what the core used to
+    evaluate for an earlier time) it would be 0.3 rad off and fault the arm."""
+    q0 = Q0.copy()
+    q0[6] = -2.9
+    k = swing(q0=q0, a=100.0, v=20.0, joint=6)
+    c = ArmDriverCore(DriverConfig(feedback_timeout_s=1e9))
+    c.on_feedback(q0, 0.0, 0.0)
+    assert c.on_command(command(k, 0.1, 0.0), 0.0) == ""
+    t_top = 0.1 + 0.2
+    for i in range(round(t_top / 0.002) + 1):
+        c.setpoint(0.002 * i)
+    q, qd, _ = c.reference(t_top)
+    b = brake(q, qd, WAM_LIMITS, 1.0)
+    assert c.on_command(command(b, t_top, t_top - 0.01, plan_id=2), t_top - 0.01) == ""
+    c.setpoint(t_top + 0.002)
+    assert c.plan_id == 2
+    t_sample = t_top - 0.015
+    c.on_feedback(k.evaluate(t_sample - 0.1)[0], t_top + 0.002, t_top + 0.002, sampled=t_sample)
+    assert c.status(t_top + 0.002)[0] == s.ArmStatus.EXECUTING
+    # A sample that is truly off (the joint stuck where it was 15 ms earlier, judged now) still faults.
+    c.on_feedback(k.evaluate(t_sample - 0.1)[0], t_top + 0.004, t_top + 0.004, sampled=t_top + 0.002)
+    assert "tracking error" in c.status(t_top + 0.004)[1]
+
+
 def test_a_trajectory_still_moving_long_after_its_issue_is_stale() -> None:
     c = ArmDriverCore(DriverConfig(max_command_age_s=0.5))
     c.on_feedback(Q0, 0.0, 0.0)

@@ -6,7 +6,12 @@ No I/O and no clock: every call takes ``now`` (court-clock seconds).
   (``esther_shared.wam.Knots``). It is accepted only if it keeps every position, velocity and
   acceleration limit, ends at rest, is fresh, and starts where the arm will be at its start time;
   otherwise it is refused with the reason and whatever ran before keeps running. Never clipped.
-- An accepted command replaces the running one at its ``start``.
+- An accepted command replaces the running one at its ``start``. Commands wait in a queue by start
+  time: a newer one drops the queued ones that start at or after it, never one due before it (a
+  planner re-planning every 10 ms for 20 ms ahead would otherwise replace each command before it
+  ran, and the arm would never leave its hold while the plans moved on without it).
+- Tracking is judged against the reference that was sent for the feedback's sample time (a short
+  history of it), not against whichever trajectory runs when the sample arrives.
 - Safe hold: an E-stop, a stale command (its trajectory still moving ``max_command_age`` after it
   was issued), stale feedback or a tracking fault make every joint decelerate at its acceleration
   limit from the current reference to rest, then hold. Only a new, valid command leaves it (and
@@ -15,6 +20,7 @@ No I/O and no clock: every call takes ``now`` (court-clock seconds).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,7 +80,9 @@ class ArmDriverCore:
         self.cfg = cfg or DriverConfig()
         self.q_min, self.q_max, self.v_max, self.a_max = self.cfg.limits.arrays()
         self.running: Running | None = None
-        self.pending: Running | None = None
+        self.queue: list[Running] = []  # accepted, not yet started; by start time
+        # (time, reference) for the last feedback_timeout: what each sample is judged against.
+        self._sent: deque[tuple[float, F64]] = deque()
         self.hold_q: F64 | None = None
         self.safe: Running | None = None  # the brake trajectory while in safe hold
         self.estop = False
@@ -99,11 +107,26 @@ class ArmDriverCore:
         if self.fault.startswith("no feedback"):
             self.fault = ""
         t_ref = now if sampled is None else min(max(sampled, now - self.cfg.feedback_timeout_s), now)
-        ref, _, _ = self.reference(t_ref)
+        ref = self._sent_at(t_ref)
+        if ref is None:
+            ref, _, _ = self.reference(t_ref)
         err = np.abs(np.asarray(q) - ref)
         j = int(np.argmax(err))
         if err[j] > self.cfg.max_tracking_error_rad and self.safe is None:
             self.enter_safe_hold(now, f"tracking error {err[j]:.3f} rad on {JOINT_NAMES[j]}", fault=True)
+
+    def _sent_at(self, t: float) -> F64 | None:
+        """The reference sent for time ``t`` (linear between two setpoints), None outside the history."""
+        h = self._sent
+        if not h or t < h[0][0] or t > h[-1][0]:
+            return None
+        i = len(h) - 1
+        while i > 0 and h[i - 1][0] > t:
+            i -= 1
+        if i == 0 or h[i][0] == t:
+            return h[i][1]
+        (t0, q0), (t1, q1) = h[i - 1], h[i]
+        return q0 + (q1 - q0) * ((t - t0) / (t1 - t0))
 
     def check_feedback(self, now: float) -> None:
         if self.last_feedback is not None and now - self.last_feedback > self.cfg.feedback_timeout_s and \
@@ -125,7 +148,8 @@ class ArmDriverCore:
             self.refusals += 1
             self.last_refusal = f"plan {cmd.plan_id}: {why}"[:200]
             return why
-        self.pending = Running(cmd.plan_id, cmd.start, cmd.stamp, _knots(cmd))
+        self.queue = [r for r in self.queue if r.start < cmd.start]
+        self.queue.append(Running(cmd.plan_id, cmd.start, cmd.stamp, _knots(cmd)))
         return ""
 
     def _validate(self, cmd: s.ArmCommand, now: float) -> str:
@@ -166,17 +190,15 @@ class ArmDriverCore:
         q, qd, _ = self.reference(now)
         self.safe = Running(self.plan_id, now, now, brake(q, qd, self.cfg.limits, self.cfg.brake_fraction))
         self.running = None
-        self.pending = None
+        self.queue = []
         self.reason = reason[:200]
         if fault:
             self.fault = reason
 
     def reference(self, now: float) -> tuple[F64, F64, F64]:
-        """The joint reference at ``now``, counting a pending command due by then."""
-        if self.pending is not None and now >= self.pending.start:
-            r: Running | None = self.pending
-        else:
-            r = self.safe or self.running
+        """The joint reference at ``now``, counting the queued commands due by then."""
+        due = [q for q in self.queue if q.start <= now]
+        r: Running | None = due[-1] if due else (self.safe or self.running)
         if r is not None:
             return r.knots.evaluate(now - r.start)
         q = self.hold_q if self.hold_q is not None else np.zeros(7)
@@ -192,9 +214,22 @@ class ArmDriverCore:
         """Advance to ``now`` and return what the joints are told, or None before any feedback."""
         if self.hold_q is None:
             return None
+        sp = self._advance(now)
+        h = self._sent
+        while h and h[-1][0] >= now:  # a clock that went back: the history after it is void
+            h.pop()
+        h.append((now, sp[0]))
+        while len(h) > 1 and h[1][0] < now - self.cfg.feedback_timeout_s:
+            h.popleft()
+        return sp
+
+    def _advance(self, now: float) -> tuple[F64, F64, F64]:
+        assert self.hold_q is not None
         self.check_feedback(now)
-        if self.pending is not None and now >= self.pending.start:
-            self.running, self.pending = self.pending, None
+        due = [q for q in self.queue if q.start <= now]
+        if due:
+            self.running = due[-1]
+            self.queue = self.queue[len(due):]
             self.safe = None
             self.fault = ""
             self.reason = ""
