@@ -177,3 +177,34 @@ def test_a_corrected_swing_ends_at_rest_on_the_court_clock(t0: float) -> None:
         done += 1
         assert not new.qd[-1].any() and wam.check_knots(new) == ""
     assert done >= 30
+
+
+def test_a_preparation_too_slow_at_its_fractions_runs_at_the_limits_rather_than_lose_the_ball() -> None:
+    """Base yaw (the slowest joint) far from its swing start, with time for the move at the driver's
+    limits but not at the preparation fractions: the stroke goes at the limits, inside them; with
+    less time than even that, it is refused with the reason."""
+    from esther_strategizer.stroke import swings, time_optimal
+
+    c = plan_contact(np.array([0.0, -1.14, 1.36]), np.array([-7.0, 0.0, -1.0]), 2.0, 0.0, IC)
+    q0 = CORE.ready_q.copy()
+    q0[BASE_YAW] -= 0.8
+    target = swings(c.q_contact, IC.shape)[BASE_YAW].q_start
+    shape = IC.shape
+
+    def t_prep(f_v: float, f_a: float) -> float:
+        return sum(d for d, _ in time_optimal(q0[BASE_YAW], 0.0, target, f_v * V_MAX[0], f_a * A_MAX[0]))
+
+    gentle = t_prep(shape.prep_speed_fraction, shape.prep_accel_fraction)
+    urgent = t_prep(shape.prep_urgent_fraction, shape.prep_urgent_fraction)
+    assert urgent < gentle - 0.02
+    lead = lead_time(shape)
+    t_now = c.t_contact - lead - 0.5 * (gentle + urgent)
+    k, _, _, why = stroke_knots(q0, np.zeros(7), t_now, c.q_contact, c.t_contact, shape=shape)
+    assert why == ""
+    assert wam.check_knots(k) == "" and dense_violation(k) == ""
+    np.testing.assert_allclose(k.evaluate(c.t_contact - t_now)[0], c.q_contact, atol=1e-9)
+    assert np.max(np.abs(k.qd[:, BASE_YAW])) > shape.prep_speed_fraction * V_MAX[0] or \
+        np.max(np.abs(k.qdd[:, BASE_YAW])) > shape.prep_accel_fraction * A_MAX[0] + 1e-9
+    _, _, _, why = stroke_knots(q0, np.zeros(7), c.t_contact - lead - 0.9 * urgent, c.q_contact, c.t_contact,
+                                shape=shape)
+    assert "joint 1 needs" in why

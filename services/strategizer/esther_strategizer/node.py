@@ -40,6 +40,9 @@ class StrokeSettings(BaseModel):
     # Moves to the swing's start use this share of each joint's limits: margin for tracking.
     prep_speed_fraction: float = Field(default=0.7, gt=0.0, le=1.0)
     prep_accel_fraction: float = Field(default=0.7, gt=0.0, le=1.0)
+    # ... unless that is too slow for the ball: then at this share (the driver's limits, as the swing).
+    # A court-8m ball 2 s in the air came at 1.26 m with 246 ms left for base yaw's 260 ms at 0.7.
+    prep_urgent_fraction: float = Field(default=1.0, gt=0.0, le=1.0)
 
 
 class StrategizerSettings(ServiceSettings):
@@ -93,6 +96,7 @@ class StrategizerSettings(ServiceSettings):
             shoulder_accel_fraction=st.shoulder_accel_fraction,
             shoulder_yaw_rad=st.shoulder_yaw_rad, wrist_yaw_rad=st.wrist_yaw_rad, wrist_pitch_rad=st.wrist_pitch_rad,
             prep_speed_fraction=st.prep_speed_fraction, prep_accel_fraction=st.prep_accel_fraction,
+            prep_urgent_fraction=st.prep_urgent_fraction,
         )
         ic = InterceptConfig(chair_yaw_rad=self.chair_yaw_rad, aim_point=self.aim_point_m, racket_cor=self.racket_cor,
                              max_aim_yaw_rad=self.max_aim_yaw_rad, min_height_m=self.min_contact_height_m, shape=shape)

@@ -13,7 +13,8 @@ A stroke is fixed by its contact configuration ``q_c`` and contact time ``t_c``:
 Every profile is piecewise-constant acceleration, so the whole trajectory is exact as
 ``esther_shared.wam.Knots``. Before its swing, each joint moves from wherever it is (position and
 velocity) to its swing's start with a time-optimal trapezoid at a fraction of its limits, and
-holds there.
+holds there; a joint that cannot make its swing's start that way moves at ``prep_urgent_fraction``
+(the driver's limits, which the swing itself uses) rather than lose the ball.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ class StrokeShape:
     wrist_pitch_rad: float = 0.0
     prep_speed_fraction: float = 0.6
     prep_accel_fraction: float = 0.6
+    # A preparation that cannot reach its swing's start in time at the fractions above runs at this
+    # share of the limits instead (speed and acceleration).
+    prep_urgent_fraction: float = 1.0
 
 
 # A profile: start time, start position, start velocity, then (duration, acceleration) segments.
@@ -194,6 +198,10 @@ def stroke_knots(q_now: F64, v_now: F64, t_now: float, q_c: F64, t_c: float, *, 
         prep = time_optimal(float(q_now[j]), float(v_now[j]), float(target),
                             shape.prep_speed_fraction * V_MAX[j], shape.prep_accel_fraction * A_MAX[j])
         t_prep = sum(d for d, _ in prep)
+        if t_now + t_prep > t_swing + 1e-9:
+            f = shape.prep_urgent_fraction
+            prep = time_optimal(float(q_now[j]), float(v_now[j]), float(target), f * V_MAX[j], f * A_MAX[j])
+            t_prep = sum(d for d, _ in prep)
         if t_now + t_prep > t_swing + 1e-9 and not reason:
             reason = (f"joint {j + 1} needs {t_prep * 1e3:.0f} ms to reach its swing start, "
                       f"{max(t_swing - t_now, 0.0) * 1e3:.0f} ms left")
