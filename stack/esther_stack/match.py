@@ -218,7 +218,10 @@ def run_harness(cfg: MatchConfig, progress: Callable[[int, int], None] | None = 
 
 # The benchmark runs its trials in blocks of this many, each a harness of its own (its own noise), side
 # by side on the machine's cores: the figures depend on the seed and the trial count, not on the cores.
-BLOCK_TRIALS = 10
+# Each block is a session: the fusion learns the floor's bounce and a launcher's spin from its first
+# balls (about three), so a block is as long as a court session's 50 balls. At 10 the bench measured
+# ten sessions' learning: lab-launcher 65% success, against 83% in blocks of 50 (100 trials, seed 0).
+BLOCK_TRIALS = 50
 
 
 @dataclass
