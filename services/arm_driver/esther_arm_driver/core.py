@@ -195,10 +195,14 @@ class ArmDriverCore:
         if fault:
             self.fault = reason
 
+    def _due(self, now: float) -> int:
+        """How many queued commands have started by ``now`` (the queue is in start order)."""
+        return sum(1 for q in self.queue if q.start <= now)
+
     def reference(self, now: float) -> tuple[F64, F64, F64]:
         """The joint reference at ``now``, counting the queued commands due by then."""
-        due = [q for q in self.queue if q.start <= now]
-        r: Running | None = due[-1] if due else (self.safe or self.running)
+        n = self._due(now)
+        r: Running | None = self.queue[n - 1] if n else (self.safe or self.running)
         if r is not None:
             return r.knots.evaluate(now - r.start)
         q = self.hold_q if self.hold_q is not None else np.zeros(7)
@@ -226,10 +230,10 @@ class ArmDriverCore:
     def _advance(self, now: float) -> tuple[F64, F64, F64]:
         assert self.hold_q is not None
         self.check_feedback(now)
-        due = [q for q in self.queue if q.start <= now]
-        if due:
-            self.running = due[-1]
-            self.queue = self.queue[len(due):]
+        n = self._due(now)
+        if n:
+            self.running = self.queue[n - 1]
+            del self.queue[:n]
             self.safe = None
             self.fault = ""
             self.reason = ""
