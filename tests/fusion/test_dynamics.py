@@ -89,6 +89,28 @@ def test_bounce_timing_and_rebound_are_exact_without_air() -> None:
     assert r.x[5] == pytest.approx(up - m.gravity * dt, abs=1e-9)
 
 
+def test_an_estimate_left_under_the_floor_and_falling_bounces_at_once() -> None:
+    """A fix near the floor can pull the estimate a centimetre under the contact height while it
+    falls: it has landed. It bounced never before (and sank on, every later fix gated out); now it
+    bounces as the ball that landed 2 mm ago (vacuum: exact)."""
+    m = BallModel(k_drag=0.0, k_lift=0.0)
+    x0 = np.array([2.0, 0.0, m.radius - 0.01, -5.0, 0.0, -5.0, 0.0, 0.0, 0.0])
+    h = 0.01
+    r = step(x0, h, m)
+    assert r.bounced
+    assert r.t_bounce == pytest.approx(-0.002, abs=1e-9)  # 1 cm at 5 m/s, before the step
+    dt = h + 0.002
+    # it struck at 5 m/s less the 2 ms of gravity since
+    assert r.x[5] == pytest.approx(m.restitution * (5.0 - m.gravity * 0.002) - m.gravity * dt, rel=1e-6)
+    assert r.x[2] > m.radius
+    # rising under the floor (just after a bounce): no second bounce
+    x1 = x0.copy()
+    x1[5] = 2.0
+    assert not step(x1, h, m).bounced
+    g, bounces = predict(Gaussian(x0, np.eye(9) * 1e-4), 0.05, m, NoiseModel())
+    assert bounces == 1 and g.x[5] > 0.0 and np.all(np.isfinite(g.P))
+
+
 def test_bounce_time_with_air_matches_a_fine_integration() -> None:
     """The bounce found inside a long step agrees with 0.1 ms steps to well under a millisecond."""
     x = LANDING.copy()

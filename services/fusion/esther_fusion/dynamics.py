@@ -284,11 +284,18 @@ def step(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> StepResu
     x1, J = midpoint(x, h, m, with_jacobian) if h <= MIDPOINT_MAX_S else rk4(x, h, m, with_jacobian)
     z0 = x[2] - m.ground_z
     z1 = x1[2] - m.ground_z
-    if not (z1 < 0.0 and x1[5] < 0.0 and z0 >= 0.0):
+    # Already under the contact height and falling: a fix near the floor pulled the estimate there
+    # (its noise is centimetres), so the ball has landed: it bounces now, not never.
+    landed = z0 < 0.0 and x[5] < 0.0
+    if not landed and not (z1 < 0.0 and x1[5] < 0.0 and z0 >= 0.0):
         return StepResult(x1, J, False, float("nan"), None)
-    tau = _hermite_root(z0, x[5], z1, x1[5], h)
-    xa, Ja = midpoint(x, tau, m, with_jacobian) if tau <= MIDPOINT_MAX_S else rk4(x, tau, m, with_jacobian)
-    if xa[5] < 0.0:  # land exactly on the surface (first order in the tiny residual)
+    if landed:
+        tau = 0.0
+        xa, Ja = x.copy(), (np.eye(N_STATE) if with_jacobian else None)
+    else:
+        tau = _hermite_root(z0, x[5], z1, x1[5], h)
+        xa, Ja = midpoint(x, tau, m, with_jacobian) if tau <= MIDPOINT_MAX_S else rk4(x, tau, m, with_jacobian)
+    if xa[5] < 0.0:  # land exactly on the surface (first order in the residual; back in time if landed)
         dt = -(xa[2] - m.ground_z) / xa[5]
         xa = xa + deriv(xa, m) * dt
         tau += dt
