@@ -241,34 +241,109 @@ def test_a_rigs_constant_bias_is_learned_and_removed() -> None:
     assert abs(ta[1].x[1] - truth_y) < abs(tb[1].x[1] - truth_y)
 
 
-def test_anchoring_replaces_the_start_spin_prior_by_the_population() -> None:
-    """In information form: a start prior N(0, s0^2) across the path becomes N(mean, std^2), the
-    rifle spin is held near zero along the heading now known, and nothing else moves."""
-    from esther_fusion.bounce_learn import across_axis
-    from esther_fusion.ekf import Gaussian
-    from esther_fusion.tracker import TrackerConfig, anchor_spin
+def test_what_the_rigs_biases_share_is_not_applied() -> None:
+    """A shift of every rig at once is a shift of the track, which innovations cannot tell from the
+    track's own lag: learned biases that share +3 cm along x (as court-8m's drifted to, each flight
+    adding to it) move no fix by it; what is one rig's own still is."""
+    from esther_fusion.tracker import TrackState
 
-    cfg = TrackerConfig(spin_prior=(170.0, 20.0))
+    tr = flight()
+    fs = fixes(tr, 0.6, R=np.eye(3) * 0.005**2)
+    common, own = np.array([0.03, 0.0, 0.0]), np.array([0.0, 0.04, 0.0])
+
+    def primed(shared: np.ndarray) -> Fusion:
+        f = Fusion()
+        st = TrackState()
+        for k in range(6):
+            b = shared + (own if k == 0 else 0.0)
+            N = np.eye(3) / 0.001**2  # learned to a millimetre: nothing the flight adds moves it
+            st.rig_bias[f"r{k}"] = (N, N @ b)
+            st.rig_bias_est[f"r{k}"] = b
+        f.state = st
+        for x in fs:
+            f.ingest(x)
+        return f
+
+    a, b = primed(common), primed(np.zeros(3))
+    ga, gb = a.state_at(0.6), b.state_at(0.6)
+    assert ga is not None and gb is not None
+    assert np.allclose(ga[1].x[:3], gb[1].x[:3], atol=2e-3)
+    # r0's own 4 cm is removed (the other five rigs' share of it, -4/6 cm, is the common mean's)
+    assert abs(ga[1].x[1] - sample(tr, 0.6)[1]) < 0.015
+
+
+def _prior_off_heading(g, cfg, deg: float) -> np.ndarray:
+    """The start prior's spin covariance on axes ``deg`` off the heading of ``g``."""
+    from esther_fusion.bounce_learn import across_axis
+
+    a = across_axis(g.x[3:6])
+    h = np.array([a[1], -a[0], 0.0])
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    a0, h0 = c * a + s * h, c * h - s * a
+    up = np.array([0.0, 0.0, 1.0])
+    return (cfg.init_spin_std_radps**2 * np.outer(a0, a0) + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
+            + cfg.init_rifle_spin_std_radps**2 * np.outer(h0, h0))
+
+
+@pytest.mark.parametrize("population", [None, (170.0, 20.0)])
+def test_anchoring_swaps_the_start_spin_prior_exactly(population) -> None:
+    """Before any fix the swap is exact: the spin's mean and covariance become the prior on the
+    heading's axes (the session's population across the path when there is one), and nothing else
+    moves."""
+    from esther_fusion.ekf import Gaussian
+    from esther_fusion.tracker import StartSpin, TrackerConfig, anchor_spin, spin_prior_on
+
+    cfg = TrackerConfig(spin_prior=population)
     x = np.zeros(9)
     x[3:6] = [-4.0, -1.0, 3.0]
-    a = across_axis(x[3:6])
-    h = np.array([a[1], -a[0], 0.0])
-    up = np.array([0.0, 0.0, 1.0])
     P = np.eye(9) * 0.01
-    # the start prior, on axes 25 degrees off the heading now known
-    c, s = np.cos(np.radians(25.0)), np.sin(np.radians(25.0))
-    a0, h0 = c * a + s * h, c * h - s * a
-    P[6:9, 6:9] = (cfg.init_spin_std_radps**2 * np.outer(a0, a0) + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
-                   + 60.0**2 * np.outer(h0, h0))
-    g = anchor_spin(Gaussian(x, P), cfg)
-    assert float(a @ g.x[6:9]) == pytest.approx(170.0, rel=0.1)
-    assert abs(float(h @ g.x[6:9])) < 0.2 * cfg.init_rifle_spin_std_radps * 170.0 / 20.0
-    assert np.sqrt(float(a @ g.P[6:9, 6:9] @ a)) < 21.0
-    assert np.sqrt(float(h @ g.P[6:9, 6:9] @ h)) < cfg.init_rifle_spin_std_radps
-    assert np.allclose(g.x[:6], x[:6]) and np.allclose(g.P[:6, :6], P[:6, :6])
-    # without the rotation the across part is exact: N(0, s0^2) -> N(170, 20^2)
-    P[6:9, 6:9] = (cfg.init_spin_std_radps**2 * np.outer(a, a) + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
-                   + cfg.init_rifle_spin_std_radps**2 * np.outer(h, h))
-    g = anchor_spin(Gaussian(x, P), cfg)
-    assert float(a @ g.x[6:9]) == pytest.approx(170.0, abs=1e-6)
-    assert float(a @ g.P[6:9, 6:9] @ a) == pytest.approx(400.0, rel=1e-6)
+    P[0, 3] = P[3, 0] = 0.004
+    g = Gaussian(x, P)
+    P[6:9, 6:9] = _prior_off_heading(g, cfg, 25.0)
+    g = Gaussian(x, P)
+    out = anchor_spin(g, StartSpin.of(g), cfg)
+    m1, P1 = spin_prior_on(x[3:6], cfg)
+    assert np.allclose(out.x[6:9], m1, atol=1e-9)
+    assert np.allclose(out.P[6:9, 6:9], P1, rtol=1e-9, atol=1e-6)
+    assert np.allclose(out.x[:6], x[:6]) and np.allclose(out.P[:6, :6], P[:6, :6])
+    assert np.allclose(out.P[:6, 6:9], 0.0, atol=1e-9)
+
+
+def test_anchoring_mid_flight_agrees_with_a_filter_started_on_the_right_axes() -> None:
+    """One form against another: a track whose start prior was 25 degrees off the heading, swapped
+    onto the heading's axes after 20 fixes, against the same track started on those axes."""
+    from esther_fusion.dynamics import BallModel
+    from esther_fusion.ekf import Gaussian, NoiseModel
+    from esther_fusion.tracker import StartSpin, Track, TrackState, fit_start, process, spin_prior_on
+
+    tr = flight("top")
+    fs = fixes(tr, 0.6, R=np.diag([0.01**2, 0.01**2, 0.02**2]))
+    model, noise = BallModel(), NoiseModel()
+    cfg = TrackerConfig(spin_anchor_max_fixes=24, spin_anchor_heading_std_rad=1e-6)
+    got = fit_start(fs[:4], model, cfg)
+    assert got is not None
+    g0 = got[0]
+    truth_v = tr.v[np.searchsorted(tr.t, fs[3].stamp)]
+    off = g0.P.copy()
+    off[6:9, 6:9] = _prior_off_heading(g0, cfg, 25.0)
+    right = g0.P.copy()
+    right[6:9, 6:9] = spin_prior_on(truth_v, cfg)[1]
+    a = TrackState(track=Track(Gaussian(g0.x, off), fs[3].stamp, 1, 4, False, fs[3].stamp,
+                               start_spin=StartSpin.of(Gaussian(g0.x, off))))
+    b = TrackState(track=Track(Gaussian(g0.x, right), fs[3].stamp, 1, 4, False, fs[3].stamp, spin_anchored=True))
+    c = TrackState(track=Track(Gaussian(g0.x, off), fs[3].stamp, 1, 4, False, fs[3].stamp, spin_anchored=True))
+    for f in fs[4:]:
+        for st_ in (a, b, c):
+            process(st_, f, model, noise, cfg)
+    assert a.track is not None and b.track is not None and c.track is not None
+    assert a.track.spin_anchored and a.track.start_spin is None
+    assert not (a.track.bounced or b.track.bounced)
+    va = a.track.g.x[3:6]
+    h = np.array([va[0], va[1], 0.0]) / np.hypot(va[0], va[1])
+    wa, wb, wc = (s_.track.g.x[6:9] for s_ in (a, b, c))
+    # the swapped track holds no rifle spin the bounce would throw sideways; the one left off does
+    assert abs(float(h @ wa)) < 3.0 and abs(float(h @ wc)) > 10.0
+    assert np.allclose(wa, wb, atol=3.0)
+    sa, sb = np.sqrt(np.diag(a.track.g.P)), np.sqrt(np.diag(b.track.g.P))
+    assert np.allclose(sa, sb, rtol=0.1)
+    assert np.allclose(a.track.g.x[:6], b.track.g.x[:6], atol=2e-3)

@@ -38,9 +38,18 @@ class Gaussian:
 
 def predict(g: Gaussian, dt: float, model: BallModel, noise: NoiseModel) -> tuple[Gaussian, int]:
     """Propagate ``dt`` >= 0 seconds; returns the new Gaussian and the number of bounces."""
+    g, bounces, _ = predict_cross(g, None, dt, model, noise)
+    return g, bounces
+
+
+def predict_cross(g: Gaussian, cross: F64 | None, dt: float, model: BallModel,
+                  noise: NoiseModel) -> tuple[Gaussian, int, F64 | None]:
+    """:func:`predict`, carrying also ``cross``: the state's covariance (9 x k) with variables that
+    the flight does not change (the spin at the track's start, see ``tracker.StartSpin``). It
+    moves with the steps' Jacobians only: process noise is independent of those variables."""
     x, P = g.x, g.P
     if dt <= 0.0:
-        return Gaussian(x.copy(), P.copy()), 0
+        return Gaussian(x.copy(), P.copy()), 0, cross
     n = max(1, math.ceil(dt / noise.max_step_s - 1e-9))
     h = dt / n
     qa, qb, qc = noise.accel_psd * h**3 / 3.0, noise.accel_psd * h * h / 2.0, noise.accel_psd * h
@@ -53,11 +62,13 @@ def predict(g: Gaussian, dt: float, model: BallModel, noise: NoiseModel) -> tupl
         x = r.x
         P = r.J @ P @ r.J.T
         P.flat[_QIDX] += q  # + process_noise(h, ...) in one indexed add: no 9x9 build
+        if cross is not None:
+            cross = r.J @ cross
         if r.bounced:
             bounces += 1
             assert r.bounce_noise is not None
             P = P + r.bounce_noise
-    return Gaussian(x, 0.5 * (P + P.T)), bounces
+    return Gaussian(x, 0.5 * (P + P.T)), bounces, cross
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from esther_fusion.bounce_learn import BounceLearnConfig, BounceLearner, SpinBelief, across_axis, measure_spin
 from esther_fusion.dynamics import F64, N_STATE, BallModel
-from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, inv3, predict, rollout, update
+from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, inv3, predict, predict_cross, rollout, update
 
 # chi-square 3 dof, 0.999: a true fix is gated out once in a thousand.
 CHI2_3_999 = 16.27
@@ -94,6 +94,36 @@ def astuple_counters(c: Counters) -> tuple[int, int, int, int, int]:
     return (c.fused, c.gated, c.tracks_started, c.tracks_lost, c.contacts)
 
 
+@dataclass(frozen=True)
+class StartSpin:
+    """The spin at the track's start, estimated beside the state until the spin prior moves onto
+    the heading's axes (:func:`anchor_spin`): the prior it was given, its estimate now, and the
+    estimate's covariance with the state. The flight does not change it (only the state's own spin
+    walks), so it holds what the start prior put in, ready to be divided out. Arrays are replaced,
+    never mutated: copies of a track share them."""
+
+    prior_mean: F64  # (3,)
+    prior_cov: F64  # (3, 3)
+    mean: F64  # (3,)
+    P: F64  # (3, 3)
+    cross: F64  # (9, 3): covariance of the state now with the start spin
+
+    @staticmethod
+    def of(g: Gaussian) -> StartSpin:
+        w, Pw = g.x[6:9].copy(), g.P[6:9, 6:9].copy()
+        return StartSpin(w, Pw, w, Pw, g.P[:, 6:9].copy())
+
+    def updated(self, g: Gaussian, z: F64, R: F64) -> StartSpin:
+        """After the fix ``z`` (covariance R) was fused into ``g`` (the Gaussian before it)."""
+        Si = inv3(g.P[:3, :3] + R)
+        if Si is None:
+            return self
+        cz = self.cross[:3, :]  # covariance of the position with the start spin
+        gain_t = Si @ cz  # the start spin's gain, transposed
+        return replace(self, mean=self.mean + gain_t.T @ (z - g.x[:3]), P=self.P - cz.T @ gain_t,
+                       cross=self.cross - g.P[:, :3] @ gain_t)
+
+
 @dataclass
 class Track:
     g: Gaussian
@@ -109,11 +139,12 @@ class Track:
     after_bounce: int = 0
     spin_anchored: bool = False  # the spin prior is on the known heading's axes (anchor_spin)
     pre_bounce_spin_var: float = 0.0  # that estimate's variance of the spin across the path, (rad/s)^2
+    start_spin: StartSpin | None = None  # until anchored (or bounced)
 
     def copy(self) -> Track:
         return Track(Gaussian(self.g.x.copy(), self.g.P.copy()), self.t, self.flight_id, self.detections,
                      self.bounced, self.last_fused, self.rejects_in_row, self.pre_bounce, self.after_bounce,
-                     self.spin_anchored, self.pre_bounce_spin_var)
+                     self.spin_anchored, self.pre_bounce_spin_var, self.start_spin)
 
 
 @dataclass
@@ -125,6 +156,8 @@ class TrackState:
     # rig id -> information matrix and vector of its pose error (translation, rotation), world
     # frame; the arrays are replaced, never mutated, so copies can share them
     rig_bias: dict[str, tuple[F64, F64]] = field(default_factory=dict)
+    # rig id -> its constant bias estimate (the 3-vector of rig_bias solved), for their common mean
+    rig_bias_est: dict[str, F64] = field(default_factory=dict)
 
     def copy(self) -> TrackState:
         return TrackState(
@@ -133,6 +166,7 @@ class TrackState:
             self.flights,
             Counters(*astuple_counters(self.counters)),
             dict(self.rig_bias),
+            dict(self.rig_bias_est),
         )
 
 
@@ -254,7 +288,11 @@ def _learn_bias(state: TrackState, fix: Fix, prior: Gaussian, clock: F64, cfg: T
     old = state.rig_bias.get(fix.rig_id)
     if fix.ray is None:  # a constant bias (3): the floor is its prior
         N3, s3 = old if old is not None and len(old[1]) == 3 else (np.eye(3) / fix.floor, np.zeros(3))
-        state.rig_bias[fix.rig_id] = (N3 + W, s3 + W @ y)
+        N3, s3 = N3 + W, s3 + W @ y
+        state.rig_bias[fix.rig_id] = (N3, s3)
+        Cb = inv3(N3)
+        if Cb is not None:
+            state.rig_bias_est[fix.rig_id] = Cb @ s3
         return
     A = _bias_jacobian(fix)
     N0, s0 = old if old is not None and len(old[1]) == 6 else (_bias_prior(cfg, fix), np.zeros(6))
@@ -262,39 +300,65 @@ def _learn_bias(state: TrackState, fix: Fix, prior: Gaussian, clock: F64, cfg: T
     state.rig_bias[fix.rig_id] = (N0 + AtW @ A, s0 + AtW @ y)
 
 
-def _scalar_update(g: Gaussian, h: F64, z: float, r: float) -> Gaussian:
-    """One linear pseudo-measurement z = h . w of the spin, variance r."""
-    Ph = g.P[:, 6:9] @ h  # P H^T
-    K = Ph / (float(h @ Ph[6:9]) + r)
-    P = g.P - np.outer(K, Ph)
-    return Gaussian(g.x + K * (z - float(h @ g.x[6:9])), 0.5 * (P + P.T))
+def _common_bias(state: TrackState) -> F64:
+    """The mean of the rigs' learned constant biases: what they share is not theirs to learn.
 
-
-def anchor_spin(g: Gaussian, cfg: TrackerConfig) -> Gaussian:
-    """Put the spin prior on the axes of the heading as it is now known.
-
-    With a session population (``cfg.spin_prior``) narrower than the start prior, the start prior's
-    across component N(0, s0^2) is replaced by the population's N(mean, std^2): in information form,
-    s0 divided out and the population multiplied in by the pseudo-measurement N(m', s'^2),
-    1/s'^2 = 1/std^2 - 1/s0^2, m' = mean s'^2 / std^2. The start prior's axes come from a short
-    noisy arc, though: with its heading some tens of degrees off, what it calls across holds rifle
-    spin, which the lift never sees, and the update along the true across axis would move the spin
-    along the old one (a 170 rad/s topspin became 100 rad/s of rifle spin, and the bounce threw the
-    ball a metre sideways). So the rifle spin is first held near zero along the current heading, a
-    pseudo-measurement of its own prior. Without a population nothing changes: that rifle variance
-    also covers what the bounce model misses of a flight's lateral kick.
+    A shift of every rig at once is a shift of the track, which the innovations cannot see; what
+    they do see of it is the track's own lag or lead, and each flight learned more of it (court-8m:
+    every rig's bias ran 1-3 cm along -x, and the track lagged the ball by 6 ms). The court's
+    AprilTags fix the frame, and the rigs' errors are independent, so their mean is kept at zero.
     """
-    if cfg.spin_prior is None:
+    est = state.rig_bias_est
+    if not est:
+        return np.zeros(3)
+    return sum(est.values(), np.zeros(3)) / len(est)
+
+
+def spin_prior_on(v: F64, cfg: TrackerConfig) -> tuple[F64, F64]:
+    """The spin prior (mean, covariance) on the axes of the heading of ``v``: across the path the
+    session's population (``cfg.spin_prior``) or the start prior's N(0, 100^2), sidespin and rifle
+    spin their own."""
+    a = across_axis(v)
+    h = np.array([a[1], -a[0], 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    mean, std = cfg.spin_prior if cfg.spin_prior is not None else (0.0, cfg.init_spin_std_radps)
+    P = (std**2 * np.outer(a, a) + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
+         + cfg.init_rifle_spin_std_radps**2 * np.outer(h, h))
+    return mean * a, P
+
+
+def anchor_spin(g: Gaussian, ss: StartSpin, cfg: TrackerConfig) -> Gaussian:
+    """Replace the start's spin prior by the same prior on the axes of the heading as now known.
+
+    The start prior's axes come from the first few fixes, whose heading can be tens of degrees
+    off. Its rifle spin (about the heading, which the lift never sees) then holds part of its
+    across spin: as the lift measures the across spin, the rifle spin's estimate follows (court-8m's
+    slice: 30-50 rad/s of rifle spin, +-60, which the bounce turned into 0.25 m sideways at the
+    plane). Here the old prior is divided out of the estimate and the new one multiplied in, on the
+    start spin ``ss`` that the track carried beside its state (information form, exact for a linear
+    flight): with L = P1^-1 - P0^-1 and e = P1^-1 m1 - P0^-1 m0, the state moves by
+    C (I + L Pw)^-1 (e - L w) and its covariance by -C (I + L Pw)^-1 L C^T (C: the state's
+    covariance with the start spin w, Pw its covariance). The new prior takes the session's spin
+    population when there is one (``cfg.spin_prior``). If the result is not a covariance (a
+    linearisation gone far), ``g`` is returned unchanged.
+    """
+    m1, P1 = spin_prior_on(g.x[3:6], cfg)
+    I0, I1 = np.linalg.inv(ss.prior_cov), np.linalg.inv(P1)
+    L = I1 - I0
+    e = I1 @ m1 - I0 @ ss.prior_mean
+    A = np.eye(3) + L @ ss.P
+    try:
+        dx = ss.cross @ np.linalg.solve(A, e - L @ ss.mean)
+        M = np.linalg.solve(A, L)
+    except np.linalg.LinAlgError:
         return g
-    mean, std = cfg.spin_prior
-    s0 = cfg.init_spin_std_radps
-    if std >= s0:
+    P = g.P - ss.cross @ M @ ss.cross.T
+    P = 0.5 * (P + P.T)
+    Pw = ss.P - ss.P @ M @ ss.P
+    if not (np.all(np.linalg.eigvalsh(0.5 * (Pw + Pw.T)) > 0.0) and np.all(np.linalg.eigvalsh(P[6:9, 6:9]) > 0.0)
+            and np.all(np.diag(P) > 0.0)):
         return g
-    a = across_axis(g.x[3:6])
-    h = np.array([a[1], -a[0], 0.0])  # the horizontal heading
-    g = _scalar_update(g, h, 0.0, cfg.init_rifle_spin_std_radps**2)
-    r = 1.0 / (1.0 / std**2 - 1.0 / s0**2)
-    return _scalar_update(g, a, mean * r / std**2, r)
+    return Gaussian(g.x + dx, P)
 
 
 def _heading_std(g: Gaussian) -> float:
@@ -317,8 +381,11 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
     if tr is not None:
         before = (tr.t, tr.g.x)
         g_before = tr.g
-        g, bounces = predict(tr.g, fix.stamp - tr.t, model, noise)
+        ss = tr.start_spin
+        g, bounces, cross = predict_cross(tr.g, None if ss is None else ss.cross, fix.stamp - tr.t, model, noise)
         tr.g, tr.t = g, max(tr.t, fix.stamp)
+        if ss is not None and cross is not None:
+            ss = tr.start_spin = None if bounces > 0 else replace(ss, cross=cross)
         if bounces > 0 and not tr.bounced:
             tr.pre_bounce = before
             a = across_axis(g_before.x[3:6])
@@ -331,7 +398,7 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
         if info is not None and len(info[1]) == 3:  # a constant bias: its own 3x3 information
             Cb = inv3(info[0])
             if Cb is not None:
-                z = fix.z - Cb @ info[1]
+                z = fix.z - (Cb @ info[1] - _common_bias(state))
                 R = fix.R + Cb + ((cfg.rig_bias_residual - 1.0) * fix.floor) * np.eye(3) + clock
         elif info is not None:
             C = np.linalg.inv(info[0])
@@ -345,11 +412,15 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
                 _learn_bias(state, fix, g, clock, cfg)
             tr.g = res.g
             tr.detections += 1
+            if ss is not None:
+                ss = tr.start_spin = ss.updated(g, z, R)
             if (not tr.spin_anchored and not tr.bounced
                     and (_heading_std(tr.g) <= cfg.spin_anchor_heading_std_rad
                          or tr.detections >= cfg.spin_anchor_max_fixes)):
-                tr.g = anchor_spin(tr.g, cfg)
+                if ss is not None:
+                    tr.g = anchor_spin(tr.g, ss, cfg)
                 tr.spin_anchored = True
+                tr.start_spin = None
             tr.after_bounce += 1 if tr.bounced else 0
             tr.last_fused = fix.stamp
             tr.rejects_in_row = 0
@@ -370,7 +441,8 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
     if tr is not None:
         c.contacts += 1
     state.flights += 1
-    state.track = Track(g0, fix.stamp, state.flights, len(pending), False, fix.stamp)
+    state.track = Track(g0, fix.stamp, state.flights, len(pending), False, fix.stamp,
+                        start_spin=StartSpin.of(g0))
     state.pending = []
     c.tracks_started += 1
     c.fused += len(pending)
