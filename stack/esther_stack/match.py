@@ -89,7 +89,10 @@ def service_plan(cfg: MatchConfig) -> list[tuple[str, str, dict[str, Any]]]:
                                         "lidar": {"enabled": cfg.with_lidar}}),
         # Eleven processes on two cores stall the world's 500 Hz arm feedback now and then: the simulated
         # match gives the driver 250 ms before it calls the link lost (a court's WAM keeps 50 ms).
-        ("arm_driver", "arm_driver", {"bus": bus, "backend": {"type": "sim"}, "feedback_timeout_ms": 250.0}),
+        # Its setpoints reach the world's plant over the bus, tens of ms late when the machine is
+        # saturated: a fast swing's samples are judged against the references of 100 ms before them.
+        ("arm_driver", "arm_driver", {"bus": bus, "backend": {"type": "sim"}, "feedback_timeout_ms": 250.0,
+                                      "max_tracking_lag_ms": 100.0}),
     ]
     for name, _service, settings in plan:
         for k, v in cfg.overrides.get(name, {}).items():

@@ -212,9 +212,38 @@ def test_a_sample_from_before_a_new_plan_is_judged_on_the_reference_sent_then() 
     t_sample = t_top - 0.015
     c.on_feedback(k.evaluate(t_sample - 0.1)[0], t_top + 0.002, t_top + 0.002, sampled=t_sample)
     assert c.status(t_top + 0.002)[0] == s.ArmStatus.EXECUTING
-    # A sample that is truly off (the joint stuck where it was 15 ms earlier, judged now) still faults.
-    c.on_feedback(k.evaluate(t_sample - 0.1)[0], t_top + 0.004, t_top + 0.004, sampled=t_top + 0.002)
+    # A sample that is truly off (the joint stuck where it was 30 ms earlier, judged now: 20 ms more
+    # than the default tracking lag allows, 0.4 rad at this speed) still faults.
+    c.on_feedback(k.evaluate(t_sample - 0.115)[0], t_top + 0.004, t_top + 0.004, sampled=t_top + 0.002)
     assert "tracking error" in c.status(t_top + 0.004)[1]
+
+
+@pytest.mark.parametrize("lag_allowed_s", [0.01, 0.1])
+def test_an_arm_late_by_its_link_follows_and_a_stuck_one_faults(lag_allowed_s: float) -> None:
+    """palm_yaw at 20 rad/s, the plant 60 ms behind its setpoints (a saturated bus): on track for a
+    driver allowing 100 ms of lag, a fault for one allowing 10. A joint that then sticks faults
+    either way, within the allowed lag and 0.25 rad of swing after it stuck."""
+    q0 = Q0.copy()
+    q0[6] = -2.9
+    k = swing(q0=q0, a=100.0, v=20.0, joint=6)
+    c = ArmDriverCore(DriverConfig(feedback_timeout_s=1e9, max_tracking_lag_s=lag_allowed_s))
+    c.on_feedback(q0, 0.0, 0.0)
+    assert c.on_command(command(k, 0.1, 0.0), 0.0) == ""
+    t_stuck = 0.35
+    faulted = None
+    for i in range(1, 300):
+        t = 0.002 * i
+        c.setpoint(t)
+        q = c.reference(max(min(t, t_stuck) - 0.06, 0.0))[0]  # late by 60 ms, stuck from t_stuck on
+        c.on_feedback(q, t, t, sampled=t)
+        if "tracking error" in c.status(t)[1]:
+            faulted = t
+            break
+    assert faulted is not None
+    if lag_allowed_s < 0.06:
+        assert faulted < 0.2  # as soon as the 50 ms the allowance misses are 0.25 rad of swing
+    else:
+        assert t_stuck < faulted < t_stuck + lag_allowed_s + 0.25 / 20.0 + 0.01
 
 
 def test_a_trajectory_still_moving_long_after_its_issue_is_stale() -> None:

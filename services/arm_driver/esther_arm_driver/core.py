@@ -42,6 +42,9 @@ class DriverConfig:
     match_qd_rps: float = 0.1
     feedback_timeout_s: float = 0.05
     max_tracking_error_rad: float = 0.25
+    # A sample is judged against the references sent over this long before it: the arm follows its
+    # setpoints late by the link's delay (the WAM's CAN: ms; a simulated plant over the bus: tens).
+    max_tracking_lag_s: float = 0.01
     brake_fraction: float = 1.0
 
 
@@ -81,7 +84,8 @@ class ArmDriverCore:
         self.q_min, self.q_max, self.v_max, self.a_max = self.cfg.limits.arrays()
         self.running: Running | None = None
         self.queue: list[Running] = []  # accepted, not yet started; by start time
-        # (time, reference) for the last feedback_timeout: what each sample is judged against.
+        # (time, reference) for the last feedback_timeout plus the tracking lag: what each sample is
+        # judged against.
         self._sent: deque[tuple[float, F64]] = deque()
         self.hold_q: F64 | None = None
         self.safe: Running | None = None  # the brake trajectory while in safe hold
@@ -107,13 +111,31 @@ class ArmDriverCore:
         if self.fault.startswith("no feedback"):
             self.fault = ""
         t_ref = now if sampled is None else min(max(sampled, now - self.cfg.feedback_timeout_s), now)
-        ref = self._sent_at(t_ref)
-        if ref is None:
+        err = self._tracking_error(np.asarray(q, dtype=float), t_ref)
+        if err is None:
             ref, _, _ = self.reference(t_ref)
-        err = np.abs(np.asarray(q) - ref)
+            err = np.abs(np.asarray(q) - ref)
         j = int(np.argmax(err))
         if err[j] > self.cfg.max_tracking_error_rad and self.safe is None:
             self.enter_safe_hold(now, f"tracking error {err[j]:.3f} rad on {JOINT_NAMES[j]}", fault=True)
+
+    def _tracking_error(self, q: F64, t: float) -> F64 | None:
+        """Per joint, the distance from ``q`` to the nearest reference sent in the
+        ``max_tracking_lag_s`` before ``t`` (None outside the history): a joint late by the link's
+        delay follows; one stuck or pushed away is as far from every one of them."""
+        end = self._sent_at(t)
+        if end is None:
+            return None
+        lo = t - self.cfg.max_tracking_lag_s
+        err = np.abs(q - end)
+        for t_i, q_i in reversed(self._sent):
+            if t_i > t:
+                continue
+            if t_i < lo:
+                break
+            err = np.minimum(err, np.abs(q - q_i))
+        start = self._sent_at(lo)
+        return err if start is None else np.minimum(err, np.abs(q - start))
 
     def _sent_at(self, t: float) -> F64 | None:
         """The reference sent for time ``t`` (linear between two setpoints), None outside the history."""
@@ -223,7 +245,7 @@ class ArmDriverCore:
         while h and h[-1][0] >= now:  # a clock that went back: the history after it is void
             h.pop()
         h.append((now, sp[0]))
-        while len(h) > 1 and h[1][0] < now - self.cfg.feedback_timeout_s:
+        while len(h) > 1 and h[1][0] < now - self.cfg.feedback_timeout_s - self.cfg.max_tracking_lag_s:
             h.popleft()
         return sp
 

@@ -40,6 +40,9 @@ class ArmDriverSettings(ServiceSettings):
     feedback_timeout_ms: float = Field(default=50.0, gt=0.0)
     # Beyond this the arm is not following (a collision, a dead motor): brake and hold.
     max_tracking_error_rad: float = Field(default=0.25, gt=0.0)
+    # The arm follows its setpoints late by the link's delay: a sample is judged against the
+    # references of this long before it (the WAM's CAN and libbarrett's servo: a few ms).
+    max_tracking_lag_ms: float = Field(default=10.0, ge=0.0, le=500.0)
     # Safe holds decelerate at this share of each joint's acceleration limit.
     brake_fraction: float = Field(default=1.0, gt=0.0, le=1.0)
 
@@ -48,7 +51,8 @@ class ArmDriverSettings(ServiceSettings):
             max_command_delay_s=self.max_command_delay_ms / 1e3, max_command_age_s=self.max_command_age_s,
             start_tolerance_s=self.start_tolerance_ms / 1e3, match_q_rad=self.match_q_rad,
             match_qd_rps=self.match_qd_rps, feedback_timeout_s=self.feedback_timeout_ms / 1e3,
-            max_tracking_error_rad=self.max_tracking_error_rad, brake_fraction=self.brake_fraction,
+            max_tracking_error_rad=self.max_tracking_error_rad, max_tracking_lag_s=self.max_tracking_lag_ms / 1e3,
+            brake_fraction=self.brake_fraction,
         )
 
 
