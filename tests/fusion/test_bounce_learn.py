@@ -131,7 +131,7 @@ def test_the_spin_population_needs_three_flights_and_rejects_an_odd_one() -> Non
 
 
 def test_the_fusion_learns_a_launchers_topspin_and_predicts_the_bounce_with_it() -> None:
-    """Five flights with 180 rad/s of topspin: from the fourth on the spin is the population's
+    """Five flights with 180 rad/s of topspin: from the second on the spin is the population's
     before the bounce, and the crossing is predicted within 30 ms at 60% of the flight."""
     rng = np.random.default_rng(5)
     model = BallModel()
@@ -157,5 +157,5 @@ def test_the_fusion_learns_a_launchers_topspin_and_predicts_the_bounce_with_it()
     assert fusion.spin is not None and len(fusion.spin.values) >= 4
     assert abs(fusion.spin.mean() - 180.0) < 10.0
     assert fusion.cfg.spin_prior is not None
-    assert all(abs(e) < 0.03 for e in errors[3:]), errors
+    assert all(abs(e) < 0.03 for e in errors[1:]), errors
     assert abs(errors[0]) > 0.1, errors  # the first flight, unlearned, is predicted late

@@ -57,7 +57,11 @@ class BounceLearnConfig:
     # learned as this session's population: a launcher's or a feeder's spin repeats ball to ball,
     # and before the bounce the lift barely tells it (C_L = S / (1 + 2 S) flattens out past S ~ 0.5).
     spin_learning: bool = True
-    spin_min_flights: int = 3  # flights measured before the population is used
+    # Flights measured before the population is used: one. Its std is then the floor's times sqrt 2
+    # (21 rad/s, against the start prior's 100), and the next flights are judged against it. Three
+    # lost the lab launcher's second and third balls of every session (Table I, 100 trials: 94% ->
+    # 98%; court-8m 97/90 -> 96/91 and lab-human 61/51 -> 63/53, i.e. unchanged).
+    spin_min_flights: int = 1
     # The spread a population never goes below, rad/s: a launcher's own is ~2 rev/s (12.6 rad/s).
     spin_min_std_radps: float = 15.0
 
