@@ -61,23 +61,41 @@ def test_calibrate_rig_then_noise_on_the_simulated_court(tmp_path: Path) -> None
 RIG_IDS = [r.id for r in render.load_rigs("court")]
 
 
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, str]]:
+    """Every rig calibrated by `esther calibrate rig --sim`, two at a time (one per core: each traces
+    its FHD views for ~20 s). Rig id -> (folder, the command's output)."""
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    root = tmp_path_factory.mktemp("calibrated")
+
+    def one(rig_id: str) -> tuple[str, tuple[Path, str]]:
+        cfg = root / f"{rig_id}.yaml"
+        r = subprocess.run([sys.executable, "-m", "esther_stack", "calibrate", "rig", "--rig", rig_id, "--sim",
+                            "--rig-config", str(cfg), "--frames", "2"], capture_output=True, text=True, timeout=600,
+                           check=False)
+        assert r.returncode == 0, r.stdout + r.stderr[-2000:]
+        return rig_id, (root, r.stdout)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pool.map(one, RIG_IDS))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("rig_id", RIG_IDS)
-def test_calibration_recovers_every_rig_within_1_cm_and_0_2_deg(tmp_path: Path, rig_id: str) -> None:
+def test_calibration_recovers_every_rig_within_1_cm_and_0_2_deg(calibrated: dict[str, tuple[Path, str]],
+                                                                rig_id: str) -> None:
     # Issue 4's goal, with a margin: each of the court's six rigs, FHD, the box 7 m in front of it.
     # Each eye alone was 0.5-1.6 cm off (rig3 1.0 cm after averaging them, the same from 5 frames
     # or 60): a bias, not noise. Now ~1 mm, and the eyes agree to ~2 mm through the factory R, T.
     import re
 
-    from esther_stack.cli import app
-
-    cfg = tmp_path / f"{rig_id}.yaml"
-    r = CliRunner().invoke(app, ["calibrate", "rig", "--rig", rig_id, "--sim", "--rig-config", str(cfg),
-                                 "--frames", "2"])
-    assert r.exit_code == 0, r.output
+    folder, output = calibrated[rig_id]
     truth = next(x for x in render.load_rigs("court") if x.id == rig_id).pose
-    pose = load_extrinsics(tmp_path / f"{rig_id}.extrinsics.yaml").pose()
+    pose = load_extrinsics(folder / f"{rig_id}.extrinsics.yaml").pose()
     assert np.linalg.norm(pose.t - truth.t) < 0.004
     assert np.degrees(rotation_angle(pose.R.T @ truth.R)) < 0.04
-    gap = re.search(r"left_right_disagreement_m: ([0-9.]+)", r.output)
-    assert gap is not None and float(gap.group(1)) < 0.005, r.output
+    gap = re.search(r"left_right_disagreement_m: ([0-9.]+)", output)
+    assert gap is not None and float(gap.group(1)) < 0.005, output

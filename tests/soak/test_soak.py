@@ -21,6 +21,7 @@ from esther_stack.soak import (
     OTHERS,
     SOAK,
     Samples,
+    SoakReport,
     analyse,
     analyse_cost,
     analyse_cpu,
@@ -31,7 +32,6 @@ from esther_stack.soak import (
     memory_kib,
     report_json,
     rss_kib,
-    run_soak,
     sample_process,
     samples_from_json,
     summary_lines,
@@ -208,12 +208,7 @@ def test_cpu_shares_first_and_last_quarter() -> None:
     assert [(m.name, m.gated, m.ok) for m in mem] == [(SOAK, False, True)]
 
 
-@pytest.mark.slow
-def test_short_soak_measures_every_service(tmp_path: Path) -> None:
-    report, smp = run_soak(0.5, sample_s=2.0, warmup_s=5.0, folder=tmp_path)
-    time.sleep(0.5)
-    assert [p.pid for p in psutil.process_iter(["cmdline"]) if str(tmp_path) in " ".join(p.info["cmdline"] or [])] == []
-    assert not report.problems, report.problems
+def _measures_every_service(report: SoakReport, smp: Samples) -> None:
     names = {m.name for m in report.memory}
     assert {"router", "sim", "fusion", "strategizer", "base_driver", "arm_driver", "rig1", "rig6"} <= names
     assert SOAK in names
@@ -223,14 +218,16 @@ def test_short_soak_measures_every_service(tmp_path: Path) -> None:
     assert all(c.first is not None and c.first > 0.0 for n, c in cpu.items() if n not in (OTHERS, "router"))
     assert any(line.strip().startswith(HOST) for line in summary_lines(report))
     gated = {r.name.split("|")[0] for r in report.rates if r.gated}
-    # Periodic topics are judged (the fusion's outputs follow the balls: in 30 s they may not count as steady).
     assert {"sim/0", "base_driver/0"} <= gated, gated
     assert any(x.name.startswith("fusion/0|in|") and x.first is not None for x in report.latencies)
     assert len(smp.t) >= 10
 
 
+# Marked soak: ./dev test runs it after the suite, alone on the machine (it judges rates), as CI does.
 @pytest.mark.slow
+@pytest.mark.soak
 def test_five_minute_soak(tmp_path: Path) -> None:
+    """`esther bench soak --minutes 5`: every service measured, no process left, and the run passes."""
     out = tmp_path / "soak.json"
     r = subprocess.run([sys.executable, "-m", "esther_stack", "bench", "soak", "--minutes", "5", "--json", str(out),
                         "--folder", str(tmp_path / "run")], capture_output=True, text=True, timeout=600, check=False)
@@ -239,6 +236,8 @@ def test_five_minute_soak(tmp_path: Path) -> None:
     time.sleep(0.5)
     marker = str(tmp_path / "run")
     assert [p.pid for p in psutil.process_iter(["cmdline"]) if marker in " ".join(p.info["cmdline"] or [])] == []
+    report = SoakReport.model_validate({k: v for k, v in got.items() if k in SoakReport.model_fields})
+    _measures_every_service(report, samples_from_json(got))
     assert r.returncode == 0, r.stdout + r.stderr[-2000:]
     assert got["passed"] and got["trials"] >= 10
     assert all(m["change"] < 0.10 for m in got["memory"])
