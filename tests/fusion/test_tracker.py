@@ -301,7 +301,7 @@ def test_anchoring_swaps_the_start_spin_prior_exactly(population) -> None:
     g = Gaussian(x, P)
     P[6:9, 6:9] = _prior_off_heading(g, cfg, 25.0)
     g = Gaussian(x, P)
-    out = anchor_spin(g, StartSpin.of(g), cfg)
+    out, _ = anchor_spin(g, StartSpin.of(g), cfg)
     m1, P1 = spin_prior_on(x[3:6], cfg)
     assert np.allclose(out.x[6:9], m1, atol=1e-9)
     assert np.allclose(out.P[6:9, 6:9], P1, rtol=1e-9, atol=1e-6)
@@ -336,7 +336,7 @@ def test_anchoring_mid_flight_agrees_with_a_filter_started_on_the_right_axes() -
         for st_ in (a, b, c):
             process(st_, f, model, noise, cfg)
     assert a.track is not None and b.track is not None and c.track is not None
-    assert a.track.spin_anchored and a.track.start_spin is None
+    assert a.track.spin_anchored  # and still carrying its start spin: the heading is never known to 1e-6
     assert not (a.track.bounced or b.track.bounced)
     va = a.track.g.x[3:6]
     h = np.array([va[0], va[1], 0.0]) / np.hypot(va[0], va[1])
@@ -347,3 +347,31 @@ def test_anchoring_mid_flight_agrees_with_a_filter_started_on_the_right_axes() -
     sa, sb = np.sqrt(np.diag(a.track.g.P)), np.sqrt(np.diag(b.track.g.P))
     assert np.allclose(sa, sb, rtol=0.1)
     assert np.allclose(a.track.g.x[:6], b.track.g.x[:6], atol=2e-3)
+
+
+def test_a_spin_prior_put_on_an_uncertain_heading_is_put_again_as_the_heading_improves() -> None:
+    """The original noise model's lab launcher: 180 rad/s of topspin, fixes 0.2 m off, the heading
+    still ~0.1 rad uncertain after the 40 fixes that anchor the prior. Anchored once, the session's
+    topspin sits on that wrong axis (rifle spin the bounce throws sideways, tens of rad/s); put again
+    as the heading improves, it follows the true axis."""
+    from esther_fusion.bounce_learn import across_axis
+    from esther_fusion.dynamics import BallModel
+    from esther_fusion.ekf import NoiseModel
+    from esther_fusion.tracker import TrackState, process
+
+    v0 = np.array([-4.3, -0.6, 5.1])
+    tr = fly([7.5, 0.0, 1.3], v0, tuple(-180.0 * across_axis(v0)), duration=1.0)
+    R = np.eye(3) * 0.2**2
+    rifle: dict[float, list[float]] = {0.7: [], 1e-9: []}
+    for seed in range(8):
+        fs = fixes(tr, 0.9, seed=seed, R=R)
+        for ratio, errs in rifle.items():
+            cfg = TrackerConfig(spin_prior=(180.0, 20.0), spin_reanchor_ratio=ratio, self_calibrate=False)
+            st_ = TrackState()
+            for f in fs:
+                process(st_, f, BallModel(), NoiseModel(), cfg)
+            assert st_.track is not None and st_.track.spin_anchored and not st_.track.bounced
+            a = across_axis(tr.v[np.searchsorted(tr.t, fs[-1].stamp)])
+            errs.append(float(np.array([a[1], -a[0], 0.0]) @ st_.track.g.x[6:9]))
+    again, once = (float(np.sqrt(np.mean(np.square(rifle[r])))) for r in (0.7, 1e-9))
+    assert again < 8.0 and once > 2.0 * again, (again, once)

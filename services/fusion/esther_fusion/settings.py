@@ -79,6 +79,9 @@ class TrackSettings(BaseModel):
     # azimuth spreads 1.6 deg), or after 40 fixes (~0.3 s of six rigs) whatever the heading.
     spin_anchor_heading_std_rad: float = Field(default=_T.spin_anchor_heading_std_rad, gt=0.0, le=0.5)
     spin_anchor_max_fixes: int = Field(default=_T.spin_anchor_max_fixes, ge=4)
+    # Put on a heading not yet known to that, the prior is put again each time the heading's std has
+    # fallen to this share of what it was (tracker.TrackerConfig says why).
+    spin_reanchor_ratio: float = Field(default=_T.spin_reanchor_ratio, gt=0.0, lt=1.0)
 
     def tracker_config(self) -> TrackerConfig:
         return TrackerConfig(
@@ -92,7 +95,7 @@ class TrackSettings(BaseModel):
             rig_clock_std_s=self.rig_clock_std_s, self_calibrate=self.self_calibrate,
             self_calibrate_rotation=self.self_calibrate_rotation, rig_bias_residual=self.rig_bias_residual,
             spin_anchor_heading_std_rad=self.spin_anchor_heading_std_rad,
-            spin_anchor_max_fixes=self.spin_anchor_max_fixes,
+            spin_anchor_max_fixes=self.spin_anchor_max_fixes, spin_reanchor_ratio=self.spin_reanchor_ratio,
         )
 
 

@@ -76,9 +76,15 @@ class TrackerConfig:
     # (bounce_learn.SpinBelief); None: the start prior alone. The spin prior is put on the heading's
     # axes (anchor_spin) once the heading is known to this (a launcher's azimuth spreads 1.6 deg), or
     # after this many fixes.
+    # A prior put on a heading still uncertain (after the fixes, not the std) widens its rifle
+    # spin by the across spin that heading error turns onto it, and is put again on the better
+    # heading each time its std has fallen to this share (the original noise model's lab launcher
+    # anchored 170 rad/s of topspin at 0.12 rad, 10 deg off: 30 rad/s of rifle spin, which the
+    # bounce threw 0.6 m/s sideways).
     spin_prior: tuple[float, float] | None = None
     spin_anchor_heading_std_rad: float = 0.03
     spin_anchor_max_fixes: int = 40
+    spin_reanchor_ratio: float = 0.7
 
 
 @dataclass
@@ -138,13 +144,14 @@ class Track:
     pre_bounce: tuple[float, F64] | None = None
     after_bounce: int = 0
     spin_anchored: bool = False  # the spin prior is on the known heading's axes (anchor_spin)
+    anchor_heading_std: float = math.inf  # the heading's std when the spin prior was last put on it, rad
     pre_bounce_spin_var: float = 0.0  # that estimate's variance of the spin across the path, (rad/s)^2
     start_spin: StartSpin | None = None  # until anchored (or bounced)
 
     def copy(self) -> Track:
         return Track(Gaussian(self.g.x.copy(), self.g.P.copy()), self.t, self.flight_id, self.detections,
                      self.bounced, self.last_fused, self.rejects_in_row, self.pre_bounce, self.after_bounce,
-                     self.spin_anchored, self.pre_bounce_spin_var, self.start_spin)
+                     self.spin_anchored, self.anchor_heading_std, self.pre_bounce_spin_var, self.start_spin)
 
 
 @dataclass
@@ -314,20 +321,25 @@ def _common_bias(state: TrackState) -> F64:
     return sum(est.values(), np.zeros(3)) / len(est)
 
 
-def spin_prior_on(v: F64, cfg: TrackerConfig) -> tuple[F64, F64]:
+def spin_prior_on(v: F64, cfg: TrackerConfig, heading_var: float = 0.0) -> tuple[F64, F64]:
     """The spin prior (mean, covariance) on the axes of the heading of ``v``: across the path the
     session's population (``cfg.spin_prior``) or the start prior's N(0, 100^2), sidespin and rifle
-    spin their own."""
+    spin their own. With a population, a heading uncertain by ``heading_var`` (rad^2) widens the
+    rifle spin by what that error turns of the across spin onto it, as in the start prior."""
     a = across_axis(v)
     h = np.array([a[1], -a[0], 0.0])
     up = np.array([0.0, 0.0, 1.0])
     mean, std = cfg.spin_prior if cfg.spin_prior is not None else (0.0, cfg.init_spin_std_radps)
+    rifle_var = cfg.init_rifle_spin_std_radps**2
+    if cfg.spin_prior is not None:
+        rifle_var += (mean * mean + std * std) * min(heading_var, 1.0)
     P = (std**2 * np.outer(a, a) + cfg.init_side_spin_std_radps**2 * np.outer(up, up)
-         + cfg.init_rifle_spin_std_radps**2 * np.outer(h, h))
+         + rifle_var * np.outer(h, h))
     return mean * a, P
 
 
-def anchor_spin(g: Gaussian, ss: StartSpin, cfg: TrackerConfig) -> Gaussian:
+def anchor_spin(g: Gaussian, ss: StartSpin, cfg: TrackerConfig,
+                heading_var: float = 0.0) -> tuple[Gaussian, StartSpin]:
     """Replace the start's spin prior by the same prior on the axes of the heading as now known.
 
     The start prior's axes come from the first few fixes, whose heading can be tens of degrees
@@ -339,10 +351,11 @@ def anchor_spin(g: Gaussian, ss: StartSpin, cfg: TrackerConfig) -> Gaussian:
     flight): with L = P1^-1 - P0^-1 and e = P1^-1 m1 - P0^-1 m0, the state moves by
     C (I + L Pw)^-1 (e - L w) and its covariance by -C (I + L Pw)^-1 L C^T (C: the state's
     covariance with the start spin w, Pw its covariance). The new prior takes the session's spin
-    population when there is one (``cfg.spin_prior``). If the result is not a covariance (a
-    linearisation gone far), ``g`` is returned unchanged.
+    population when there is one (``cfg.spin_prior``), its rifle spin widened by ``heading_var``
+    (:func:`spin_prior_on`). Returns the state and the start spin under the new prior, ready for
+    the next swap; if the result is not a covariance (a linearisation gone far), both unchanged.
     """
-    m1, P1 = spin_prior_on(g.x[3:6], cfg)
+    m1, P1 = spin_prior_on(g.x[3:6], cfg, heading_var)
     I0, I1 = np.linalg.inv(ss.prior_cov), np.linalg.inv(P1)
     L = I1 - I0
     e = I1 @ m1 - I0 @ ss.prior_mean
@@ -350,15 +363,32 @@ def anchor_spin(g: Gaussian, ss: StartSpin, cfg: TrackerConfig) -> Gaussian:
     try:
         dx = ss.cross @ np.linalg.solve(A, e - L @ ss.mean)
         M = np.linalg.solve(A, L)
+        dw = ss.P @ np.linalg.solve(A, e - L @ ss.mean)
     except np.linalg.LinAlgError:
-        return g
+        return g, ss
     P = g.P - ss.cross @ M @ ss.cross.T
     P = 0.5 * (P + P.T)
     Pw = ss.P - ss.P @ M @ ss.P
-    if not (np.all(np.linalg.eigvalsh(0.5 * (Pw + Pw.T)) > 0.0) and np.all(np.linalg.eigvalsh(P[6:9, 6:9]) > 0.0)
+    Pw = 0.5 * (Pw + Pw.T)
+    if not (np.all(np.linalg.eigvalsh(Pw) > 0.0) and np.all(np.linalg.eigvalsh(P[6:9, 6:9]) > 0.0)
             and np.all(np.diag(P) > 0.0)):
-        return g
-    return Gaussian(g.x + dx, P)
+        return g, ss
+    return Gaussian(g.x + dx, P), StartSpin(m1, P1, ss.mean + dw, Pw, ss.cross - ss.cross @ M @ ss.P)
+
+
+def _anchor(tr: Track, ss: StartSpin | None, cfg: TrackerConfig) -> None:
+    """Put the spin prior on the heading once it is known (or after enough fixes), and again on the
+    better heading until it is known (``spin_reanchor_ratio``); then the start spin is dropped."""
+    hs = _heading_std(tr.g)
+    known = hs <= cfg.spin_anchor_heading_std_rad
+    if not (known or (not tr.spin_anchored and tr.detections >= cfg.spin_anchor_max_fixes)
+            or (tr.spin_anchored and hs <= cfg.spin_reanchor_ratio * tr.anchor_heading_std)):
+        return
+    if ss is not None:
+        tr.g, ss = anchor_spin(tr.g, ss, cfg, 0.0 if known else min(hs * hs, 1.0))
+    tr.spin_anchored = True
+    tr.anchor_heading_std = hs
+    tr.start_spin = None if known else ss
 
 
 def _heading_std(g: Gaussian) -> float:
@@ -414,13 +444,8 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
             tr.detections += 1
             if ss is not None:
                 ss = tr.start_spin = ss.updated(g, z, R)
-            if (not tr.spin_anchored and not tr.bounced
-                    and (_heading_std(tr.g) <= cfg.spin_anchor_heading_std_rad
-                         or tr.detections >= cfg.spin_anchor_max_fixes)):
-                if ss is not None:
-                    tr.g = anchor_spin(tr.g, ss, cfg)
-                tr.spin_anchored = True
-                tr.start_spin = None
+            if not tr.bounced and (ss is not None or not tr.spin_anchored):
+                _anchor(tr, ss, cfg)
             tr.after_bounce += 1 if tr.bounced else 0
             tr.last_fused = fix.stamp
             tr.rejects_in_row = 0
