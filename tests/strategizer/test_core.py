@@ -9,7 +9,7 @@ import pytest
 
 from esther_shared import schemas as s
 from esther_shared import wam
-from esther_strategizer.core import StrategizerCore, chair_travel_time
+from esther_strategizer.core import StrategizerCore, chair_profile, chair_shortfall, chair_travel_time
 
 I3 = ((1e-4, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e-4))
 Z3 = ((0.0, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e-4))
@@ -163,6 +163,47 @@ def test_chair_travel_time() -> None:
     # Moving away, or too fast to stop: longer than from rest.
     assert chair_travel_time(0.5, 1.42, 1.60, 2.0, -1.0) > chair_travel_time(0.5, 1.42, 1.60, 2.0)
     assert chair_travel_time(0.2, 1.42, 1.60, 2.0, 2.0) > 2.0 / 1.60
+
+
+@pytest.mark.parametrize(("d", "v0"), [(0.71, 0.0), (4.0, 0.0), (0.5, 1.0), (0.5, -1.0), (0.2, 2.0), (-0.8, 0.6),
+                                       (0.0, 0.0)])
+def test_the_chair_profile_is_the_travel_time_s_move(d: float, v0: float) -> None:
+    """One form against another: the spans of the move last the travel time, start at the chair's
+    speed, join without jumps and end at rest on the goal; the shortfall falls to zero there."""
+    a, b, vmax = 1.42, 1.60, 2.0
+    spans = chair_profile(d, a, b, vmax, v0)
+    assert sum(t for t, *_ in spans) == pytest.approx(chair_travel_time(d, a, b, vmax, v0), abs=1e-9)
+    x, u = 0.0, v0
+    for t, x0, u0, acc in spans:
+        assert (x0, u0) == pytest.approx((x, u), abs=1e-9) and abs(acc) in (0.0, a, b) and t > 0.0
+        assert abs(u0 + acc * t) <= vmax + 1e-9 or abs(u0) > vmax
+        x, u = x0 + u0 * t + 0.5 * acc * t * t, u0 + acc * t
+    assert (x, u) == pytest.approx((d, 0.0), abs=1e-9)
+    need = chair_travel_time(d, a, b, vmax, v0)
+    assert chair_shortfall(d, a, b, vmax, v0, after_s=need) == pytest.approx(0.0, abs=1e-9)
+    assert chair_shortfall(d, a, b, vmax, v0, after_s=need + 1.0) == pytest.approx(0.0, abs=1e-9)
+    assert chair_shortfall(d, a, b, vmax, v0, after_s=-1.0) == pytest.approx(abs(d), abs=1e-9)
+    if abs(d) > 0.1 and v0 >= 0.0:  # the last 0.1 s of its stop: 0.5 * 1.6 * 0.1^2 = 8 mm short
+        assert chair_shortfall(d, a, b, vmax, v0, after_s=need - 0.1) == pytest.approx(0.008, abs=1e-9)
+
+
+def test_a_chair_braking_onto_its_goal_as_the_ball_arrives_is_planned_for() -> None:
+    """A stroke is planned when the chair will be within chair_tolerance_m of its goal at contact
+    (less the margin), still braking; farther than that it is refused."""
+    y_ball = -1.1 + 0.7
+    first = core().on_prediction(pred(0.0, y=y_ball, t_cross=5.0), 0.0)
+    assert first.goal is not None
+    c = core()
+    need = chair_travel_time(first.goal.y, c.cfg.chair_accel_mps2, c.cfg.chair_decel_mps2, c.cfg.chair_speed_mps)
+    assert need > 0.9
+    # late by 0.15 s: 0.5 * 1.6 * 0.15^2 = 18 mm short; by 0.3 s: 72 mm
+    for late_s, planned in ((0.15, True), (0.30, False)):
+        c = core()
+        out = c.on_prediction(pred(0.0, y=y_ball, t_cross=need + c.cfg.chair_margin_s - late_s), 0.0)
+        assert out.plan is not None and out.goal is not None
+        assert (out.plan.status == s.PlanStatus.PLANNED) is planned, out.plan.reason
+        if not planned:
+            assert "chair needs" in out.plan.reason
 
 
 def test_an_unchanged_goal_is_resent_so_it_never_goes_stale() -> None:

@@ -62,6 +62,7 @@ class CoreConfig:
     chair_decel_mps2: float = 1.60
     chair_speed_mps: float = 2.0
     chair_margin_s: float = 0.1
+    chair_tolerance_m: float = 0.04
     ready_delay_s: float = 0.3
     ready_tolerance_rad: float = 0.02
     # The base driver stops the chair when its goal is older than its timeout (300 ms): the current goal
@@ -136,6 +137,49 @@ def chair_travel_time(d: float, accel: float, decel: float, v_max: float, v0: fl
         return t + (vp - u0) / accel + vp / decel
     d_ramps = (v_max * v_max - u0 * u0) / (2.0 * accel) + v_max * v_max / (2.0 * decel)
     return t + (v_max - u0) / accel + v_max / decel + (D - d_ramps) / v_max
+
+
+def chair_profile(d: float, accel: float, decel: float, v_max: float,
+                  v0: float = 0.0) -> list[tuple[float, float, float, float]]:
+    """The time-optimal move of :func:`chair_travel_time` as spans of constant acceleration:
+    (duration, start position, start speed, acceleration), along the chair's axis, from 0."""
+    spans: list[tuple[float, float, float, float]] = []
+    x, u = 0.0, v0
+
+    def span(t: float, a: float) -> None:
+        nonlocal x, u
+        if t > 0.0:
+            spans.append((t, x, u, a))
+            x, u = x + u * t + 0.5 * a * t * t, u + a * t
+
+    for _ in range(3):  # brake (moving away, or too fast to stop), then at most one more try
+        s = 1.0 if d - x >= 0.0 else -1.0
+        D, w = abs(d - x), s * u
+        if w < 0.0 or w * w / (2.0 * decel) > D + 1e-12:
+            span(abs(u) / decel, -math.copysign(decel, u))
+            continue
+        vp = math.sqrt((2.0 * D * accel * decel + w * w * decel) / (accel + decel))
+        if vp <= v_max:
+            span((vp - w) / accel, s * accel)
+            span(vp / decel, -s * decel)
+        else:
+            d_ramps = (v_max * v_max - w * w) / (2.0 * accel) + v_max * v_max / (2.0 * decel)
+            span((v_max - w) / accel, s * accel)
+            span((D - d_ramps) / v_max, 0.0)
+            span(v_max / decel, -s * decel)
+        break
+    return spans
+
+
+def chair_shortfall(d: float, accel: float, decel: float, v_max: float, v0: float, *, after_s: float) -> float:
+    """How far from ``d`` the chair still is ``after_s`` into its time-optimal move there (m)."""
+    x, t = 0.0, max(after_s, 0.0)
+    for dt, x0, u0, a in chair_profile(d, accel, decel, v_max, v0):
+        if t <= dt:
+            return abs(d - (x0 + u0 * t + 0.5 * a * t * t))
+        t -= dt
+        x = x0 + u0 * dt + 0.5 * a * dt * dt
+    return abs(d - x)
 
 
 class StrategizerCore:
@@ -277,7 +321,9 @@ class StrategizerCore:
                                  v_y)
         if goal_ok:
             self._maybe_goal(now, c, msg.flight_id, out)
-        if need + self.cfg.chair_margin_s > c.t_contact - now:
+        left = c.t_contact - now - self.cfg.chair_margin_s
+        if need > left and chair_shortfall(d, self.cfg.chair_accel_mps2, self.cfg.chair_decel_mps2,
+                                           self.cfg.chair_speed_mps, v_y, after_s=left) > self.cfg.chair_tolerance_m:
             self._refuse(now, msg, f"chair needs {need:.2f} s to move {d:+.2f} m, ball arrives in "
                          f"{c.t_contact - now:.2f} s", out, c)
             return out

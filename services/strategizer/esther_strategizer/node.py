@@ -76,6 +76,10 @@ class StrategizerSettings(ServiceSettings):
     chair_speed_mps: float = Field(default=2.0, gt=0.0)
     # The chair should have settled this long before contact.
     chair_margin_ms: float = Field(default=100.0, ge=0.0)
+    # ... or be this close to its goal by then, still braking: the last 40 mm of a stop take ~0.22 s
+    # at 1.6 m/s^2, and the racket head is 320 mm long along the arm (lab-human's fast balls far
+    # from the chair were refused for their whole flight by a few hundredths of a second).
+    chair_tolerance_mm: float = Field(default=40.0, ge=0.0, le=150.0)
     # Plan on predictions this certain even before the fusion calls them confident: the swing starts
     # ~0.6 s before contact, often before the bounce, when a few centimetres cannot be had yet, and
     # the arm and the chair need the first plan early. A plan is revised until the cut-off, so this
@@ -107,6 +111,7 @@ class StrategizerSettings(ServiceSettings):
             replan_min_change_m=self.replan_min_change_mm / 1e3, replan_min_change_s=self.replan_min_change_ms / 1e3,
             chair_accel_mps2=self.chair_accel_mps2, chair_decel_mps2=self.chair_decel_mps2,
             chair_speed_mps=self.chair_speed_mps, chair_margin_s=self.chair_margin_ms / 1e3,
+            chair_tolerance_m=self.chair_tolerance_mm / 1e3,
             ready_delay_s=self.ready_delay_ms / 1e3, plan_max_point_std_m=self.plan_max_point_std_m,
             plan_max_time_std_s=self.plan_max_time_std_ms / 1e3,
         )
