@@ -81,17 +81,42 @@ def test_outliers_are_gated_counted_and_harmless() -> None:
     assert np.allclose(a.g.x[:6], b.g.x[:6], atol=1e-6)
 
 
-def test_a_gap_ends_the_track_and_the_next_ball_is_a_new_flight() -> None:
+def test_a_ball_unseen_for_a_while_coasts_and_its_fixes_rejoin_the_track() -> None:
+    """A lob above the rigs' views: 0.4 s without a fix, the place still known to a few cm."""
     tr = flight()
-    first = fixes(tr, 0.5)
-    second = fixes(tr, 1.0, t_start=0.9, seq0=10_000)  # nothing for 0.4 s > gap_s
-    f = run(first)
+    f = run(fixes(tr, 0.5))
+    got = f.state_at(0.85)
+    assert got is not None and got[0].flight_id == 1
+    e = got[1].x[:3] - sample(tr, 0.85)
+    assert np.linalg.norm(e) < 0.15 and float(e @ np.linalg.solve(got[1].P[:3, :3], e)) < 16.3  # and as sure as it says
+    assert float(np.max(np.diag(got[1].P)[:3])) < f.cfg.lost_std_m**2
+    for x in fixes(tr, 1.0, t_start=0.9, seq0=10_000):
+        f.ingest(x)
     assert f.track is not None and f.track.flight_id == 1
-    assert f.state_at(0.85) is None  # the readout stops after the gap, before any new fix
-    for x in second:
+    assert f.state.counters.tracks_lost == 0 and f.state.counters.tracks_started == 1
+
+
+def test_a_gap_ends_the_track_and_the_next_ball_is_a_new_flight() -> None:
+    """Lost after max_coast_s unseen, or once the place it predicts is vaguer than lost_std_m."""
+    from esther_fusion.ekf import NoiseModel
+
+    tr = flight()
+    f = run(fixes(tr, 0.5))
+    assert f.track is not None and f.track.flight_id == 1
+    assert f.state_at(0.5 + f.cfg.max_coast_s + 0.05) is None  # the readout stops, before any new fix
+    ball2 = fly([8.5, -0.5, 1.0], [-8.0, 0.2, 3.5], (0.0, 0.0, 0.0), t0=2.2, duration=0.5)
+    for x in fixes(ball2, 2.6, t_start=2.2, seq0=10_000):
         f.ingest(x)
     assert f.track is not None and f.track.flight_id == 2
     assert f.state.counters.tracks_lost == 1
+    # A model that knows the flight less well: 0.4 s unseen is too long.
+    vague = Fusion(noise=NoiseModel(accel_psd=20.0))
+    for x in fixes(tr, 0.5):
+        vague.ingest(x)
+    assert vague.state_at(0.6) is not None and vague.state_at(0.85) is None
+    for x in fixes(tr, 1.0, t_start=0.9, seq0=10_000):
+        vague.ingest(x)
+    assert vague.track is not None and vague.track.flight_id == 2 and vague.state.counters.tracks_lost == 1
 
 
 def test_racket_contact_starts_a_new_flight() -> None:

@@ -133,6 +133,8 @@ class FusionNode(Node):
             return
         x = tr.g.x
         dt = fix.stamp - tr.t
+        if abs(dt) > 0.1:  # back from a stretch unseen: the quadratic below is no longer the flight
+            return
         p = x[:3] + x[3:6] * dt + 0.5 * deriv(x, self.fusion.model)[3:6] * dt * dt
         if min(float(x[2]), float(p[2])) < 0.2:  # a bounce may lie in between
             return

@@ -61,7 +61,11 @@ class TrackSettings(BaseModel):
     init_spin_std_radps: float = Field(default=_T.init_spin_std_radps, ge=0.0)
     init_side_spin_std_radps: float = Field(default=_T.init_side_spin_std_radps, ge=0.0)
     init_rifle_spin_std_radps: float = Field(default=_T.init_rifle_spin_std_radps, ge=0.0)
+    # A ball unseen for gap_s is lost once its predicted place is vaguer than lost_std_m (a lob above
+    # the rigs' views comes back predicted to cm), and after max_coast_s whatever (tracker.py).
     gap_s: float = Field(default=_T.gap_s, gt=0.0, le=5.0)
+    lost_std_m: float = Field(default=_T.lost_std_m, gt=0.0, le=5.0)
+    max_coast_s: float = Field(default=_T.max_coast_s, gt=0.0, le=5.0)
     # Rigs on Wi-Fi arrive 40-100 ms late; 0.6 s leaves room for a stalled link.
     history_s: float = Field(default=_T.history_s, ge=0.5, le=5.0)
     min_detections_confident: int = Field(default=_T.min_detections_confident, ge=1)
@@ -89,6 +93,7 @@ class TrackSettings(BaseModel):
             init_chi2_per_dof=self.init_chi2_per_dof, init_spin_std_radps=self.init_spin_std_radps,
             init_side_spin_std_radps=self.init_side_spin_std_radps,
             init_rifle_spin_std_radps=self.init_rifle_spin_std_radps, gap_s=self.gap_s,
+            lost_std_m=self.lost_std_m, max_coast_s=self.max_coast_s,
             history_s=self.history_s, min_detections_confident=self.min_detections_confident,
             confident_point_std_m=self.confident_point_std_m, confident_time_std_s=self.confident_time_std_s,
             rig_position_std_m=self.rig_position_std_m, rig_rotation_std_rad=self.rig_rotation_std_rad,

@@ -52,7 +52,13 @@ class TrackerConfig:
     init_side_spin_std_radps: float = 20.0  # about the vertical (sidespin): ~3 rev/s, ground strokes add little
     init_rifle_spin_std_radps: float = 10.0  # about the heading: strokes and launchers barely make it
     init_pos_inflate: float = 2.0  # the fit ignores the change of drag in its window
-    gap_s: float = 0.3  # no fused fix for this long: the ball is lost
+    # No fused fix for gap_s: the ball is lost, unless its predicted place is still known to
+    # lost_std_m (largest axis); never after max_coast_s. A court-12m lob goes unseen for ~0.8 s
+    # above the rigs' views and comes back predicted to a few cm; lost at 0.3 s, the track restarted
+    # from four fixes metres off, three times a flight.
+    gap_s: float = 0.3
+    lost_std_m: float = 0.3
+    max_coast_s: float = 1.5
     history_s: float = 0.6  # late fixes up to this much older than the newest are replayed
     min_detections_confident: int = 8
     confident_point_std_m: float = 0.05  # 4 sigma of the worst direction inside the 0.20 m head
@@ -400,19 +406,28 @@ def _heading_std(g: Gaussian) -> float:
     return math.sqrt(max(float(a @ g.P[3:5, 3:5] @ a), 0.0)) / n
 
 
+def lost(tr: Track, t: float, g: Gaussian, cfg: TrackerConfig) -> bool:
+    """Whether the track, predicted to ``t`` as ``g``, has lost its ball (``gap_s``, ``lost_std_m``)."""
+    gap = t - tr.last_fused
+    if gap <= cfg.gap_s:
+        return False
+    return gap > cfg.max_coast_s or float(np.max(np.diag(g.P)[:3])) > cfg.lost_std_m**2
+
+
 def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cfg: TrackerConfig) -> None:
     """Fuse one valid fix into ``state`` (in place). Fixes must come in stamp order."""
     c = state.counters
     tr = state.track
-    if tr is not None and fix.stamp - tr.last_fused > cfg.gap_s:
-        state.track = tr = None
-        c.tracks_lost += 1
-        state.pending.clear()
+    if tr is not None:
+        ss = tr.start_spin
+        g, bounces, cross = predict_cross(tr.g, None if ss is None else ss.cross, fix.stamp - tr.t, model, noise)
+        if lost(tr, fix.stamp, g, cfg):
+            state.track = tr = None
+            c.tracks_lost += 1
+            state.pending.clear()
     if tr is not None:
         before = (tr.t, tr.g.x)
         g_before = tr.g
-        ss = tr.start_spin
-        g, bounces, cross = predict_cross(tr.g, None if ss is None else ss.cross, fix.stamp - tr.t, model, noise)
         tr.g, tr.t = g, max(tr.t, fix.stamp)
         if ss is not None and cross is not None:
             ss = tr.start_spin = None if bounces > 0 else replace(ss, cross=cross)
@@ -652,17 +667,21 @@ class Fusion:
     # --- readout
     @property
     def track(self) -> Track | None:
+        """The track, unless no fix has joined it for longer than it may coast (``max_coast_s``)."""
         tr = self.state.track
-        if tr is not None and self.newest - tr.last_fused > self.cfg.gap_s:
+        if tr is not None and self.newest - tr.last_fused > self.cfg.max_coast_s:
             return None
         return tr
 
     def state_at(self, t: float) -> tuple[Track, Gaussian, bool] | None:
-        """The track and its Gaussian predicted to ``t`` (never earlier than its last fix)."""
+        """The track and its Gaussian predicted to ``t`` (never earlier than its last fix); None once
+        the ball is lost (:func:`lost`)."""
         tr = self.track
-        if tr is None or t - tr.last_fused > self.cfg.gap_s:
+        if tr is None:
             return None
         g, bounces = predict(tr.g, t - tr.t, self.model, self.noise)
+        if lost(tr, t, g, self.cfg):
+            return None
         return tr, g, tr.bounced or bounces > 0
 
     def predict_plane(self, t: float, plane_x: float) -> tuple[Track, float, Crossing, bool] | None:
