@@ -677,7 +677,7 @@ class Fusion:
         """The track and its Gaussian predicted to ``t`` (never earlier than its last fix); None once
         the ball is lost (:func:`lost`)."""
         tr = self.track
-        if tr is None:
+        if tr is None or t - tr.last_fused > self.cfg.max_coast_s:
             return None
         g, bounces = predict(tr.g, t - tr.t, self.model, self.noise)
         if lost(tr, t, g, self.cfg):
