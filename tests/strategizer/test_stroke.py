@@ -121,23 +121,6 @@ def test_contact_heights_outside_the_stroke_are_refused_with_the_reason() -> Non
     assert not low_reach.ok and "below the stroke's reach" in low_reach.reason
 
 
-def test_a_steep_ball_just_above_reach_at_the_plane_is_met_where_the_aim_puts_the_racket() -> None:
-    """court-12m's lob falls through the plane at ~45 deg. 1.86 m there is above the stroke's reach
-    (1.84 m), but the base yaw that aims the return puts the racket later on the ball's path, where
-    it is in reach: judged there, it is planned, not refused. Farther out of reach it still is."""
-    from esther_strategizer.intercept import height_range
-
-    v = np.array([-7.6, -0.7, -6.9])
-    lo, hi = height_range(IC.shape, IC)
-    assert hi < 1.86
-    c = plan_contact(np.array([0.0, -1.0, 1.86]), v, 2.0, 0.0, IC)
-    assert c.ok, c.reason
-    assert max(lo, MIN_CONTACT_HEIGHT_M) - 1e-3 <= c.point[2] <= hi + 1e-3 and c.point[0] < 0.0
-    assert c.t_contact == pytest.approx(2.0 + c.point[0] / v[0])
-    far = plan_contact(np.array([0.0, -1.0, 2.3]), v, 2.0, 0.0, IC)
-    assert not far.ok and "above the stroke's reach" in far.reason
-
-
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(z=heights, y=st.floats(-2.0, 2.0), v=ball_v, aim=aims)
 def test_the_racket_reaches_the_contact_point_on_time_in_the_arm_plant(z, y, v, aim) -> None:

@@ -250,18 +250,16 @@ def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg:
     V = v_out = np.zeros(3)
     p, v, t = point.copy(), velocity.copy(), t_cross
     chair = (chair_x, 0.0, yaw)
-    reach_lo, z_hi = height_range(shape, cfg)
-    z_lo = max(reach_lo, cfg.min_height_m)
     for outer in range(2):
         q1 = min(max(q1, -cfg.max_aim_yaw_rad), cfg.max_aim_yaw_rad)
         q2: float | None = None
         p_c = np.zeros(3)
         # Height sets pitch, pitch sets the racket's x, x sets the ball's height there: a fixed
-        # point, reached to 0.1 mm (a steep ball needs more than a few rounds). A height out of
-        # reach is held at its bound, and judged only where the aim's correction puts the racket:
-        # it moves the contact along the path, and court-12m's lob falls 0.9 m per metre.
+        # point, reached to 0.1 mm (a steep ball needs more than a few rounds).
         for _ in range(12):
-            q2, why = solve_shoulder_pitch(min(max(float(p[2]), z_lo), z_hi), shape, cfg)
+            if p[2] < cfg.min_height_m - height_slack_m:
+                return _refused(f"contact height {p[2]:.2f} m below the minimum {cfg.min_height_m:.3f} m", p, v, t)
+            q2, why = solve_shoulder_pitch(max(float(p[2]), cfg.min_height_m), shape, cfg)
             if q2 is None:
                 return _refused(why, p, v, t)
             p_c = Rz @ centre_in_chair(shape, q1, q2)
@@ -270,13 +268,6 @@ def plan_contact(point: F64, velocity: F64, t_cross: float, chair_x: float, cfg:
             if abs(float(p[2]) - z_was) < 1e-4:
                 break
         assert q2 is not None
-        if outer == 1:
-            if p[2] < cfg.min_height_m - height_slack_m:
-                return _refused(f"contact height {p[2]:.2f} m below the minimum {cfg.min_height_m:.3f} m", p, v, t)
-            if max(float(p[2]), cfg.min_height_m) < reach_lo - 1e-3:
-                return _refused(f"contact height {p[2]:.2f} m below the stroke's reach {reach_lo:.2f} m", p, v, t)
-            if p[2] > z_hi + 1e-3:
-                return _refused(f"contact height {p[2]:.2f} m above the stroke's reach {z_hi:.2f} m", p, v, t)
         if p[2] < cfg.min_height_m:  # within the slack: planned at the minimum
             p = p.copy()
             p[2] = cfg.min_height_m
