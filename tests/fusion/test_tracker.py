@@ -109,6 +109,10 @@ def test_a_gap_ends_the_track_and_the_next_ball_is_a_new_flight() -> None:
         f.ingest(x)
     assert f.track is not None and f.track.flight_id == 2
     assert f.state.counters.tracks_lost == 1
+    # A fix a day later ends the track at once, without predicting the flight across the day.
+    late = Fix("r0", 99_999, 86_400.0, np.array([8.0, 0.0, 1.0]), R_ANISO)
+    f.ingest(late)
+    assert f.state.counters.tracks_lost == 2
     # A model that knows the flight less well: 0.4 s unseen is too long.
     vague = Fusion(noise=NoiseModel(accel_psd=20.0))
     for x in fixes(tr, 0.5):

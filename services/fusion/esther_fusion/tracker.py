@@ -418,6 +418,10 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
     """Fuse one valid fix into ``state`` (in place). Fixes must come in stamp order."""
     c = state.counters
     tr = state.track
+    if tr is not None and fix.stamp - tr.last_fused > cfg.max_coast_s:  # lost: not worth predicting
+        state.track = tr = None
+        c.tracks_lost += 1
+        state.pending.clear()
     if tr is not None:
         ss = tr.start_spin
         g, bounces, cross = predict_cross(tr.g, None if ss is None else ss.cross, fix.stamp - tr.t, model, noise)
