@@ -168,8 +168,9 @@ def test_chair_travel_time() -> None:
 @pytest.mark.parametrize(("d", "v0"), [(0.71, 0.0), (4.0, 0.0), (0.5, 1.0), (0.5, -1.0), (0.2, 2.0), (-0.8, 0.6),
                                        (0.0, 0.0)])
 def test_the_chair_profile_is_the_travel_time_s_move(d: float, v0: float) -> None:
-    """One form against another: the spans of the move last the travel time, start at the chair's
-    speed, join without jumps and end at rest on the goal; the shortfall falls to zero there."""
+    """The spans of the move (whose durations are the travel time, checked with figures above)
+    start at the chair's speed, keep its limits, join without jumps and end at rest on the goal; the
+    shortfall falls to zero there."""
     a, b, vmax = 1.42, 1.60, 2.0
     spans = chair_profile(d, a, b, vmax, v0)
     assert sum(t for t, *_ in spans) == pytest.approx(chair_travel_time(d, a, b, vmax, v0), abs=1e-9)

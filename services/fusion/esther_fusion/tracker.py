@@ -367,9 +367,8 @@ def anchor_spin(g: Gaussian, ss: StartSpin, cfg: TrackerConfig,
     e = I1 @ m1 - I0 @ ss.prior_mean
     A = np.eye(3) + L @ ss.P
     try:
-        dx = ss.cross @ np.linalg.solve(A, e - L @ ss.mean)
+        shift = np.linalg.solve(A, e - L @ ss.mean)
         M = np.linalg.solve(A, L)
-        dw = ss.P @ np.linalg.solve(A, e - L @ ss.mean)
     except np.linalg.LinAlgError:
         return g, ss
     P = g.P - ss.cross @ M @ ss.cross.T
@@ -379,7 +378,8 @@ def anchor_spin(g: Gaussian, ss: StartSpin, cfg: TrackerConfig,
     if not (np.all(np.linalg.eigvalsh(Pw) > 0.0) and np.all(np.linalg.eigvalsh(P[6:9, 6:9]) > 0.0)
             and np.all(np.diag(P) > 0.0)):
         return g, ss
-    return Gaussian(g.x + dx, P), StartSpin(m1, P1, ss.mean + dw, Pw, ss.cross - ss.cross @ M @ ss.P)
+    return (Gaussian(g.x + ss.cross @ shift, P),
+            StartSpin(m1, P1, ss.mean + ss.P @ shift, Pw, ss.cross - ss.cross @ M @ ss.P))
 
 
 def _anchor(tr: Track, ss: StartSpin | None, cfg: TrackerConfig) -> None:
@@ -391,7 +391,7 @@ def _anchor(tr: Track, ss: StartSpin | None, cfg: TrackerConfig) -> None:
             or (tr.spin_anchored and hs <= cfg.spin_reanchor_ratio * tr.anchor_heading_std)):
         return
     if ss is not None:
-        tr.g, ss = anchor_spin(tr.g, ss, cfg, 0.0 if known else min(hs * hs, 1.0))
+        tr.g, ss = anchor_spin(tr.g, ss, cfg, 0.0 if known else hs * hs)
     tr.spin_anchored = True
     tr.anchor_heading_std = hs
     tr.start_spin = None if known else ss
@@ -407,11 +407,9 @@ def _heading_std(g: Gaussian) -> float:
 
 
 def lost(tr: Track, t: float, g: Gaussian, cfg: TrackerConfig) -> bool:
-    """Whether the track, predicted to ``t`` as ``g``, has lost its ball (``gap_s``, ``lost_std_m``)."""
-    gap = t - tr.last_fused
-    if gap <= cfg.gap_s:
-        return False
-    return gap > cfg.max_coast_s or float(np.max(np.diag(g.P)[:3])) > cfg.lost_std_m**2
+    """Whether the track, predicted to ``t`` as ``g`` (within ``max_coast_s`` of its last fix: the
+    callers end it past that before predicting), has lost its ball (``gap_s``, ``lost_std_m``)."""
+    return t - tr.last_fused > cfg.gap_s and float(np.max(np.diag(g.P)[:3])) > cfg.lost_std_m**2
 
 
 def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cfg: TrackerConfig) -> None:

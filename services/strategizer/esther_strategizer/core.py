@@ -123,20 +123,7 @@ class Active:
 
 def chair_travel_time(d: float, accel: float, decel: float, v_max: float, v0: float = 0.0) -> float:
     """Time to move ``d`` metres and stop, starting at speed ``v0`` along the same axis (trapezoid)."""
-    s = 1.0 if d >= 0.0 else -1.0
-    D, u0, t = abs(d), s * v0, 0.0
-    if u0 < 0.0:  # moving away: brake first
-        t += -u0 / decel
-        D += u0 * u0 / (2.0 * decel)
-        u0 = 0.0
-    stop = u0 * u0 / (2.0 * decel)
-    if stop > D:  # too fast to stop in time: stop, then come back from rest
-        return t + u0 / decel + chair_travel_time(stop - D, accel, decel, v_max)
-    vp = math.sqrt((2.0 * D * accel * decel + u0 * u0 * decel) / (accel + decel))
-    if vp <= v_max:
-        return t + (vp - u0) / accel + vp / decel
-    d_ramps = (v_max * v_max - u0 * u0) / (2.0 * accel) + v_max * v_max / (2.0 * decel)
-    return t + (v_max - u0) / accel + v_max / decel + (D - d_ramps) / v_max
+    return sum(dt for dt, *_ in chair_profile(d, accel, decel, v_max, v0))
 
 
 def chair_profile(d: float, accel: float, decel: float, v_max: float,
