@@ -11,9 +11,15 @@ ARG BASE=python:3.11-slim
 FROM ${BASE} AS install
 ARG PACKAGES=esther-shared
 COPY wheels /wheels
+# The fusion's numba kernels are compiled here, into a cache of the image's own: numba reads no
+# cache it cannot write, and a service compiling at start-up would wait ~10 s for its first fix.
+ENV NUMBA_CACHE_DIR=/opt/esther/numba-cache
 RUN python3 -m venv /opt/esther \
  && /opt/esther/bin/pip install --no-cache-dir --no-index --find-links /wheels ${PACKAGES} \
- && find /opt/esther -name '__pycache__' -prune -exec rm -rf {} +
+ && find /opt/esther -name '__pycache__' -prune -exec rm -rf {} + \
+ && mkdir -p "$NUMBA_CACHE_DIR" \
+ && if /opt/esther/bin/python -c "import esther_fusion" 2>/dev/null; then \
+      /opt/esther/bin/python -c "from esther_fusion.tracker import warm_up; warm_up()"; fi
 
 FROM ${BASE}
 COPY --from=install /opt/esther /opt/esther
@@ -21,8 +27,10 @@ COPY --from=install /opt/esther /opt/esther
 # video for the cameras.
 RUN echo 'esther:x:10001:10001::/home/esther:/usr/sbin/nologin' >> /etc/passwd \
  && echo 'esther:x:10001:' >> /etc/group \
- && mkdir -p /home/esther /data && chown 10001:10001 /home/esther /data
+ && mkdir -p /home/esther /data && chown 10001:10001 /home/esther /data \
+ && chown -R 10001:10001 /opt/esther/numba-cache
 ENV PATH=/opt/esther/bin:$PATH \
+    NUMBA_CACHE_DIR=/opt/esther/numba-cache \
     PYTHONUNBUFFERED=1 \
     ESTHER_CONNECT=tcp/127.0.0.1:7447 \
     ESTHER_SERVICE=router \

@@ -191,3 +191,59 @@ def test_rollout_crossing_covariance_matches_monte_carlo() -> None:
     mc = np.cov(np.array(out).T)
     assert np.allclose(np.sqrt(np.diag(c.cov_tyz)), np.sqrt(np.diag(mc)), rtol=0.15)
     assert c.point[0] == 0.5
+
+
+def test_the_compiled_prediction_is_the_step_by_step_one_through_a_bounce() -> None:
+    """predict_cross runs its steps in one compiled loop that stops before a bounce: against the
+    plain loop of step() with its process noise, the mean, covariance and carried cross-covariance
+    agree, before, across and after the bounce, and for steps of either integrator."""
+    from esther_fusion.dynamics import process_noise
+    from esther_fusion.ekf import predict_cross
+
+    rng = np.random.default_rng(11)
+    noise = NoiseModel()
+    A = rng.standard_normal((9, 9))
+    P0 = 1e-3 * (A @ A.T) + np.diag([1e-4] * 3 + [1e-2] * 3 + [100.0] * 3)
+    cross0 = rng.standard_normal((9, 3))
+    x0 = np.array([3.0, 0.3, 0.6, -7.0, 0.2, -1.0, 10.0, -100.0, 5.0])  # lands after ~0.2 s
+    for dt in (0.007, 0.05, 0.15, 0.3, 0.45):
+        g, bounces, cross = predict_cross(Gaussian(x0, P0), cross0, dt, M, noise)
+        n = max(1, math.ceil(dt / noise.max_step_s - 1e-9))
+        h = dt / n
+        x, P, C, nb = x0.copy(), P0.copy(), cross0.copy(), 0
+        for _ in range(n):
+            r = step(x, h, M)
+            assert r.J is not None
+            x, P, C = r.x, r.J @ P @ r.J.T + process_noise(h, noise.accel_psd, noise.spin_psd), r.J @ C
+            if r.bounced:
+                assert r.bounce_noise is not None
+                P, nb = P + r.bounce_noise, nb + 1
+        assert bounces == nb == (1 if dt > 0.2 else 0)
+        assert cross is not None
+        assert np.allclose(g.x, x, rtol=1e-12, atol=1e-12)
+        assert np.allclose(g.P, 0.5 * (P + P.T), rtol=1e-9, atol=1e-12)
+        assert np.allclose(cross, C, rtol=1e-9, atol=1e-12)
+
+
+def test_the_update_is_filterpys_kalman_update() -> None:
+    from filterpy.kalman import KalmanFilter
+
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        A = rng.standard_normal((9, 9))
+        P = A @ A.T + np.eye(9)
+        x = rng.standard_normal(9)
+        B = rng.standard_normal((3, 3))
+        R = 0.1 * (B @ B.T) + 0.01 * np.eye(3)
+        z = x[:3] + rng.standard_normal(3)
+        kf = KalmanFilter(dim_x=9, dim_z=3)
+        kf.x, kf.P, kf.R = x.copy(), P.copy(), R
+        kf.H = np.hstack([np.eye(3), np.zeros((3, 6))])
+        kf.update(z)
+        res = update(Gaussian(x, P), z, R, gate_nis=1e9)
+        assert res.accepted
+        assert np.allclose(res.g.x, kf.x, rtol=1e-9, atol=1e-9)
+        assert np.allclose(res.g.P, kf.P, rtol=1e-7, atol=1e-9)
+        assert res.nis == pytest.approx(float(kf.y @ kf.SI @ kf.y), rel=1e-9)
+        gated = update(Gaussian(x, P), z, R, gate_nis=0.5 * res.nis)
+        assert not gated.accepted and gated.g.x is x

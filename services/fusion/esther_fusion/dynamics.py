@@ -12,21 +12,25 @@ curvature. The bounce (ball centre reaching ``radius`` above the
 ground while falling) is an instantaneous map with uncertain restitution and friction; the
 Jacobians through it carry the saltation term for the state-dependent bounce time.
 
-Propagation is classical RK4 with its exact discrete Jacobian (the chain rule through the four
-stages), so that the covariance and the mean move with the same map.
+Propagation is the explicit midpoint rule for the filter's short steps and classical RK4 for longer
+ones, each with the Jacobian of its own map, so that the covariance and the mean move together. The
+flight's vector field, its Jacobian and the steps are compiled with numba (``cache=True``: once per
+machine): in plain Python each costs a microsecond per numpy call, and the filter takes ~150 steps
+a second per rig pool, with a rewind for every late fix.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
 N_STATE = 9
-I9 = np.eye(N_STATE)
 MIDPOINT_MAX_S = 0.01  # steps up to this use the explicit midpoint rule, longer ones RK4
 
 # Air density 1.225 kg/m^3 (sea-level standard), ball radius 0.0335 m, mass 0.0575 kg (REFERENCE.md).
@@ -63,45 +67,48 @@ class BallModel:
     def ground_z(self) -> float:
         return self.radius
 
+    @cached_property
+    def params(self) -> F64:
+        """(gravity, k_drag, k_lift, radius): the flight's parameters as the compiled steps take them."""
+        return np.array([self.gravity, self.k_drag, self.k_lift, self.radius])
+
     def bounce_param_cov(self) -> F64:
         return np.diag([self.restitution_std**2, self.friction_std**2, self.grip_share_std**2])
 
 
+@njit(cache=True)
 def _lift_factor(s: float, w: float, r: float) -> float:
     """C_L / S = 1 / (1 + 2 S) with S = r |w| / |v|, written as |v| / (|v| + 2 r |w|)."""
     return s / (s + 2.0 * r * w) if s > 1e-9 else 0.0
 
 
-def _f(x: list[float], m: BallModel) -> list[float]:
-    """dx/dt on plain floats (numpy's per-call overhead would dominate a 9-vector)."""
-    _, _, _, vx, vy, vz, wx, wy, wz = x
+@njit(cache=True)
+def _f(x: F64, p: F64) -> F64:
+    """dx/dt; ``p`` is :attr:`BallModel.params` (gravity, k_drag, k_lift, radius)."""
+    vx, vy, vz, wx, wy, wz = x[3], x[4], x[5], x[6], x[7], x[8]
     s = math.sqrt(vx * vx + vy * vy + vz * vz)
-    kd = m.k_drag * s
-    kl = m.k_lift * _lift_factor(s, math.sqrt(wx * wx + wy * wy + wz * wz), m.radius)
-    return [
-        vx, vy, vz,
-        -kd * vx + kl * (wy * vz - wz * vy),
-        -kd * vy + kl * (wz * vx - wx * vz),
-        -m.gravity - kd * vz + kl * (wx * vy - wy * vx),
-        0.0, 0.0, 0.0,
-    ]
+    kd = p[1] * s
+    kl = p[2] * _lift_factor(s, math.sqrt(wx * wx + wy * wy + wz * wz), p[3])
+    out = np.zeros(N_STATE)
+    out[0], out[1], out[2] = vx, vy, vz
+    out[3] = -kd * vx + kl * (wy * vz - wz * vy)
+    out[4] = -kd * vy + kl * (wz * vx - wx * vz)
+    out[5] = -p[0] - kd * vz + kl * (wx * vy - wy * vx)
+    return out
 
 
 def deriv(x: F64, m: BallModel) -> F64:
     """dx/dt."""
-    return np.array(_f(x.tolist(), m))
+    return _f(np.asarray(x, dtype=np.float64), m.params)
 
 
-_A0 = np.zeros((N_STATE, N_STATE))
-_A0[0, 3] = _A0[1, 4] = _A0[2, 5] = 1.0
-
-
-def _jac(x: list[float], m: BallModel) -> F64:
-    _, _, _, vx, vy, vz, wx, wy, wz = x
+@njit(cache=True)
+def _jac(x: F64, p: F64) -> F64:
+    vx, vy, vz, wx, wy, wz = x[3], x[4], x[5], x[6], x[7], x[8]
     s = math.sqrt(vx * vx + vy * vy + vz * vz)
     w = math.sqrt(wx * wx + wy * wy + wz * wz)
-    r = m.radius
-    k, kl = m.k_drag, m.k_lift * _lift_factor(s, w, r)
+    r = p[3]
+    k, kl = p[1], p[2] * _lift_factor(s, w, r)
     # d(-k |v| v)/dv = -k (|v| I + v v^T / |v|); d(w x v)/dv = [w]x; d(w x v)/dw = -[v]x
     q = k / s if s > 1e-9 else 0.0
     ks = k * s
@@ -109,31 +116,67 @@ def _jac(x: list[float], m: BallModel) -> F64:
     cx, cy, cz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx
     if s > 1e-9 and w > 1e-9:
         d = (s + 2.0 * r * w) ** 2
-        gv = m.k_lift * 2.0 * r * w / (d * s)
-        gw = -m.k_lift * 2.0 * r * s / (d * w)
+        gv = p[2] * 2.0 * r * w / (d * s)
+        gw = -p[2] * 2.0 * r * s / (d * w)
     else:
         gv = gw = 0.0
     ax, ay, az = gv * cx, gv * cy, gv * cz
     bx, by, bz = gw * cx, gw * cy, gw * cz
-    A = _A0.copy()
-    A[3:6, 3:9] = [
-        [-ks - q * vx * vx + ax * vx, -q * vx * vy - kl * wz + ax * vy, -q * vx * vz + kl * wy + ax * vz,
-         bx * wx, kl * vz + bx * wy, -kl * vy + bx * wz],
-        [-q * vy * vx + kl * wz + ay * vx, -ks - q * vy * vy + ay * vy, -q * vy * vz - kl * wx + ay * vz,
-         -kl * vz + by * wx, by * wy, kl * vx + by * wz],
-        [-q * vz * vx - kl * wy + az * vx, -q * vz * vy + kl * wx + az * vy, -ks - q * vz * vz + az * vz,
-         kl * vy + bz * wx, -kl * vx + bz * wy, bz * wz],
-    ]
+    A = np.zeros((N_STATE, N_STATE))
+    A[0, 3] = A[1, 4] = A[2, 5] = 1.0
+    A[3, 3] = -ks - q * vx * vx + ax * vx
+    A[3, 4] = -q * vx * vy - kl * wz + ax * vy
+    A[3, 5] = -q * vx * vz + kl * wy + ax * vz
+    A[3, 6], A[3, 7], A[3, 8] = bx * wx, kl * vz + bx * wy, -kl * vy + bx * wz
+    A[4, 3] = -q * vy * vx + kl * wz + ay * vx
+    A[4, 4] = -ks - q * vy * vy + ay * vy
+    A[4, 5] = -q * vy * vz - kl * wx + ay * vz
+    A[4, 6], A[4, 7], A[4, 8] = -kl * vz + by * wx, by * wy, kl * vx + by * wz
+    A[5, 3] = -q * vz * vx - kl * wy + az * vx
+    A[5, 4] = -q * vz * vy + kl * wx + az * vy
+    A[5, 5] = -ks - q * vz * vz + az * vz
+    A[5, 6], A[5, 7], A[5, 8] = kl * vy + bz * wx, -kl * vx + bz * wy, bz * wz
     return A
 
 
 def jacobian(x: F64, m: BallModel) -> F64:
     """A = d(dx/dt)/dx."""
-    return _jac(x.tolist(), m)
+    return _jac(np.asarray(x, dtype=np.float64), m.params)
 
 
-def _axpy(a: float, d: list[float], x: list[float]) -> list[float]:
-    return [xi + a * di for xi, di in zip(x, d, strict=True)]
+@njit(cache=True)
+def _midpoint(x: F64, h: float, p: F64, with_jacobian: bool) -> tuple[F64, F64]:
+    xm = x + 0.5 * h * _f(x, p)
+    x1 = x + h * _f(xm, p)
+    if not with_jacobian:
+        return x1, np.zeros((0, 0))
+    hA = h * _jac(xm, p)
+    return x1, np.eye(N_STATE) + hA + 0.5 * (hA @ hA)
+
+
+@njit(cache=True)
+def _rk4(x: F64, h: float, p: F64, with_jacobian: bool) -> tuple[F64, F64]:
+    k1 = _f(x, p)
+    k2 = _f(x + 0.5 * h * k1, p)
+    x3 = x + 0.5 * h * k2
+    k3 = _f(x3, p)
+    k4 = _f(x + h * k3, p)
+    x1 = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    if not with_jacobian:
+        return x1, np.zeros((0, 0))
+    hA = h * _jac(x3, p)
+    eye = np.eye(N_STATE)
+    if h <= 0.01:  # the third-order term is below 1e-9 here: one product instead of two
+        return x1, eye + hA + 0.5 * (hA @ hA)
+    return x1, eye + hA + (hA @ (0.5 * eye + hA / 6.0)) @ hA
+
+
+@njit(cache=True)
+def _advance(x: F64, h: float, p: F64, with_jacobian: bool) -> tuple[F64, F64]:
+    """The explicit midpoint rule for steps up to ``MIDPOINT_MAX_S``, RK4 beyond."""
+    if h <= MIDPOINT_MAX_S:
+        return _midpoint(x, h, p, with_jacobian)
+    return _rk4(x, h, p, with_jacobian)
 
 
 def midpoint(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64, F64 | None]:
@@ -142,16 +185,8 @@ def midpoint(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tupl
     Its local error, h^3 times the ball's jerk (~2 m/s^3) over 6, is ~1e-7 m at 7 ms: a thousand
     times below any rig's noise, for half the cost of RK4.
     """
-    xl = x.tolist()
-    k1 = _f(xl, m)
-    hh = 0.5 * h
-    xm = [xl[i] + hh * k1[i] for i in range(N_STATE)]
-    k2 = _f(xm, m)
-    x1 = np.array([xl[i] + h * k2[i] for i in range(N_STATE)])
-    if not with_jacobian:
-        return x1, None
-    hA = h * _jac(xm, m)
-    return x1, I9 + hA + 0.5 * (hA @ hA)
+    x1, J = _midpoint(np.asarray(x, dtype=np.float64), h, m.params, with_jacobian)
+    return x1, (J if with_jacobian else None)
 
 
 def rk4(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64, F64 | None]:
@@ -160,20 +195,46 @@ def rk4(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> tuple[F64
     The Jacobian is the Taylor series of exp(h A) with A at the step's midpoint, to third order
     (second for steps of 10 ms or less, where the next term is below 1e-9).
     """
-    xl = x.tolist()
-    k1 = _f(xl, m)
-    k2 = _f(_axpy(0.5 * h, k1, xl), m)
-    x3l = _axpy(0.5 * h, k2, xl)
-    k3 = _f(x3l, m)
-    k4 = _f(_axpy(h, k3, xl), m)
-    c = h / 6.0
-    x1 = np.array([xi + c * (a + 2.0 * b + 2.0 * cc + d) for xi, a, b, cc, d in zip(xl, k1, k2, k3, k4, strict=True)])
-    if not with_jacobian:
-        return x1, None
-    hA = h * _jac(x3l, m)
-    if h <= 0.01:  # the third-order term is below 1e-9 here: one product instead of two
-        return x1, I9 + hA + 0.5 * (hA @ hA)
-    return x1, I9 + hA + (hA @ (0.5 * I9 + hA / 6.0)) @ hA
+    x1, J = _rk4(np.asarray(x, dtype=np.float64), h, m.params, with_jacobian)
+    return x1, (J if with_jacobian else None)
+
+
+@njit(cache=True)
+def _lands(x: F64, x1: F64, ground_z: float) -> bool:
+    """Whether a step from ``x`` to ``x1`` bounces (see :func:`step`)."""
+    z0 = x[2] - ground_z
+    return (z0 < 0.0 and x[5] < 0.0) or (x1[2] - ground_z < 0.0 and x1[5] < 0.0 and z0 >= 0.0)
+
+
+@njit(cache=True)
+def propagate(  # noqa: PLR0917 (numba takes no keyword-only parameters)
+        x: F64, P: F64, cross: F64, h: float, n: int, p: F64, accel_psd: float, spin_psd: float,
+) -> tuple[F64, F64, F64, int]:
+    """Up to ``n`` steps of ``h`` of the mean, its covariance (with white acceleration noise and a
+    random walk of the spin, as :func:`process_noise`) and ``cross`` (moved by the Jacobians alone),
+    stopping before the first step that bounces: returns the state after the steps done (the
+    covariance symmetrised) and their number. The bounce itself is left to :func:`step`, which
+    finds its time and its uncertain restitution and friction."""
+    qa, qb, qc = accel_psd * h**3 / 3.0, accel_psd * h * h / 2.0, accel_psd * h
+    qd = spin_psd * h
+    Pf = P.copy()
+    done = n
+    for k in range(n):
+        x1, J = _advance(x, h, p, True)
+        if _lands(x, x1, p[3]):  # the ground is at the ball's radius
+            done = k
+            break
+        x = x1
+        Pf = J @ Pf @ J.T
+        for i in range(3):
+            Pf[i, i] += qa
+            Pf[i + 3, i + 3] += qc
+            Pf[i + 6, i + 6] += qd
+            Pf[i, i + 3] += qb
+            Pf[i + 3, i] += qb
+        if cross.shape[1] > 0:
+            cross = J @ cross
+    return x, 0.5 * (Pf + Pf.T), cross, done
 
 
 def _bounce_out(x: list[float], p: tuple[float, float, float], m: BallModel) -> list[float]:
@@ -281,30 +342,29 @@ class StepResult:
 
 def step(x: F64, h: float, m: BallModel, with_jacobian: bool = True) -> StepResult:
     """Advance ``h`` seconds, bouncing if the ball centre reaches ``radius`` while falling."""
-    x1, J = midpoint(x, h, m, with_jacobian) if h <= MIDPOINT_MAX_S else rk4(x, h, m, with_jacobian)
+    x = np.asarray(x, dtype=np.float64)
+    p = m.params
+    x1, J = _advance(x, h, p, with_jacobian)
+    # Also a bounce: already under the contact height and falling. A fix near the floor pulled the
+    # estimate there (its noise is centimetres), so the ball has landed: it bounces now, not never.
+    if not _lands(x, x1, m.ground_z):
+        return StepResult(x1, J if with_jacobian else None, False, float("nan"), None)
     z0 = x[2] - m.ground_z
-    z1 = x1[2] - m.ground_z
-    # Already under the contact height and falling: a fix near the floor pulled the estimate there
-    # (its noise is centimetres), so the ball has landed: it bounces now, not never.
-    landed = z0 < 0.0 and x[5] < 0.0
-    if not landed and not (z1 < 0.0 and x1[5] < 0.0 and z0 >= 0.0):
-        return StepResult(x1, J, False, float("nan"), None)
-    if landed:
+    if z0 < 0.0 and x[5] < 0.0:
         tau = 0.0
-        xa, Ja = x.copy(), (np.eye(N_STATE) if with_jacobian else None)
+        xa, Ja = x.copy(), np.eye(N_STATE)
     else:
-        tau = _hermite_root(z0, x[5], z1, x1[5], h)
-        xa, Ja = midpoint(x, tau, m, with_jacobian) if tau <= MIDPOINT_MAX_S else rk4(x, tau, m, with_jacobian)
+        tau = _hermite_root(z0, x[5], x1[2] - m.ground_z, x1[5], h)
+        xa, Ja = _advance(x, tau, p, with_jacobian)
     if xa[5] < 0.0:  # land exactly on the surface (first order in the residual; back in time if landed)
         dt = -(xa[2] - m.ground_z) / xa[5]
         xa = xa + deriv(xa, m) * dt
         tau += dt
     xb, G, Gp = bounce_map(xa, m, with_jacobian=with_jacobian)
     rest = max(h - tau, 0.0)
-    xc, Jb = midpoint(xb, rest, m, with_jacobian) if rest <= MIDPOINT_MAX_S else rk4(xb, rest, m, with_jacobian)
+    xc, Jb = _advance(xb, rest, p, with_jacobian)
     if not with_jacobian:
         return StepResult(xc, None, True, tau, None)
-    assert Ja is not None and Jb is not None
     S = saltation(xa, xb, G, m) if abs(xa[5]) > 1e-6 else G
     Jp = Jb @ Gp
     noise = Jp @ m.bounce_param_cov() @ Jp.T

@@ -10,11 +10,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from esther_fusion.dynamics import F64, N_STATE, BallModel, deriv, process_noise, rk4, step
+from esther_fusion.dynamics import F64, N_STATE, BallModel, deriv, process_noise, propagate, rk4, step
 
-# Flat indices of Q's non-zeros: the diagonal (p, v, w) and the p-v cross terms, both sides.
-_QIDX = np.array([i * 10 for i in range(9)] + [i * 9 + i + 3 for i in range(3)] + [(i + 3) * 9 + i for i in range(3)])
+_NO_CROSS = np.zeros((N_STATE, 0))
 H = np.zeros((3, N_STATE))
 H[0, 0] = H[1, 1] = H[2, 2] = 1.0
 
@@ -52,23 +52,24 @@ def predict_cross(g: Gaussian, cross: F64 | None, dt: float, model: BallModel,
         return Gaussian(x.copy(), P.copy()), 0, cross
     n = max(1, math.ceil(dt / noise.max_step_s - 1e-9))
     h = dt / n
-    qa, qb, qc = noise.accel_psd * h**3 / 3.0, noise.accel_psd * h * h / 2.0, noise.accel_psd * h
-    qd = noise.spin_psd * h
-    q = np.array([qa, qa, qa, qc, qc, qc, qd, qd, qd, qb, qb, qb, qb, qb, qb])
-    bounces = 0
-    for _ in range(n):
-        r = step(x, h, model)
-        assert r.J is not None
+    c = _NO_CROSS if cross is None else np.ascontiguousarray(cross, dtype=np.float64)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    bounces = done = 0
+    while True:
+        x, P, c, k = propagate(x, P, c, h, n - done, model.params, noise.accel_psd, noise.spin_psd)
+        done += k
+        if done >= n:
+            return Gaussian(x, P), bounces, (None if cross is None else c)
+        r = step(x, h, model)  # the step that bounces: its time, restitution and friction
+        assert r.J is not None and r.bounce_noise is not None
         x = r.x
-        P = r.J @ P @ r.J.T
-        P.flat[_QIDX] += q  # + process_noise(h, ...) in one indexed add: no 9x9 build
+        P = r.J @ P @ r.J.T + process_noise(h, noise.accel_psd, noise.spin_psd) + r.bounce_noise
+        P = 0.5 * (P + P.T)
         if cross is not None:
-            cross = r.J @ cross
-        if r.bounced:
-            bounces += 1
-            assert r.bounce_noise is not None
-            P = P + r.bounce_noise
-    return Gaussian(x, 0.5 * (P + P.T)), bounces, cross
+            c = r.J @ c
+        bounces += 1
+        done += 1
 
 
 @dataclass(frozen=True)
@@ -78,32 +79,48 @@ class UpdateResult:
     accepted: bool
 
 
-def inv3(S: F64) -> F64 | None:
-    """Inverse of a symmetric 3x3 matrix by cofactors (None if singular); numpy's costs 10x more."""
-    (a, b, c), (_, d, e), (_, _, f) = S.tolist()
+@njit(cache=True)
+def inv3_ok(S: F64) -> tuple[F64, bool]:
+    a, b, c, d, e, f = S[0, 0], S[0, 1], S[0, 2], S[1, 1], S[1, 2], S[2, 2]
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
     det = a * A + b * B + c * C
+    out = np.empty((3, 3))
     if not det > 1e-300:
-        return None
+        return out, False
     D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
-    return np.array([[A, B, C], [B, D, E], [C, E, F]]) / det
+    out[0, 0], out[0, 1], out[0, 2] = A / det, B / det, C / det
+    out[1, 0], out[1, 1], out[1, 2] = B / det, D / det, E / det
+    out[2, 0], out[2, 1], out[2, 2] = C / det, E / det, F / det
+    return out, True
+
+
+def inv3(S: F64) -> F64 | None:
+    """Inverse of a symmetric 3x3 matrix by cofactors (None if singular); numpy's costs 10x more."""
+    Si, ok = inv3_ok(np.asarray(S, dtype=np.float64))
+    return Si if ok else None
+
+
+@njit(cache=True)
+def _update(x: F64, P: F64, z: F64, R: F64, gate_nis: float) -> tuple[F64, F64, float, bool]:
+    y = z - x[:3]
+    Si, ok = inv3_ok(P[:3, :3] + R)
+    if not ok:
+        return x, P, math.inf, False
+    nis = float(y @ (Si @ y))
+    if not nis <= gate_nis:
+        return x, P, nis, False
+    PHt = np.ascontiguousarray(P[:, :3])
+    K = PHt @ Si
+    Pn = P - K @ PHt.T  # (I - K H) P, symmetrised; S is well conditioned (R >= 1e-8 m^2)
+    return x + K @ y, 0.5 * (Pn + Pn.T), nis, True
 
 
 def update(g: Gaussian, z: F64, R: F64, gate_nis: float) -> UpdateResult:
     """Fuse one position fix with covariance R, unless its NIS exceeds ``gate_nis``."""
-    y = z - g.x[:3]
-    S = g.P[:3, :3] + R
-    Si = inv3(S)
-    if Si is None:
-        return UpdateResult(g, math.inf, False)
-    nis = float(y @ Si @ y)
-    if not nis <= gate_nis:
-        return UpdateResult(g, nis, False)
-    PHt = g.P[:, :3]
-    K = PHt @ Si
-    x = g.x + K @ y
-    P = g.P - K @ PHt.T  # (I - K H) P, symmetrised below; S is well conditioned (R >= 1e-8 m^2)
-    return UpdateResult(Gaussian(x, 0.5 * (P + P.T)), nis, True)
+    x, P, nis, ok = _update(np.ascontiguousarray(g.x, dtype=np.float64), np.ascontiguousarray(g.P, dtype=np.float64),
+                            np.ascontiguousarray(z, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+                            gate_nis)
+    return UpdateResult(Gaussian(x, P) if ok else g, nis, ok)
 
 
 @dataclass(frozen=True)

@@ -17,10 +17,22 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numba import njit
 
 from esther_fusion.bounce_learn import BounceLearnConfig, BounceLearner, SpinBelief, across_axis, measure_spin
 from esther_fusion.dynamics import F64, N_STATE, BallModel
-from esther_fusion.ekf import Crossing, Gaussian, NoiseModel, inv3, predict, predict_cross, rollout, update
+from esther_fusion.ekf import (
+    Crossing,
+    Gaussian,
+    NoiseModel,
+    flow,
+    inv3,
+    inv3_ok,
+    predict,
+    predict_cross,
+    rollout,
+    update,
+)
 
 # chi-square 3 dof, 0.999: a true fix is gated out once in a thousand.
 CHI2_3_999 = 16.27
@@ -293,24 +305,53 @@ def _bias_prior(cfg: TrackerConfig, fix: Fix) -> F64:
 
 def _learn_bias(state: TrackState, fix: Fix, prior: Gaussian, clock: F64, cfg: TrackerConfig) -> None:
     """Add one innovation (fix minus the prediction before it) to its rig's pose-error estimate."""
-    R_raw = fix.R - fix.floor * np.eye(3)
-    W = inv3(R_raw + prior.P[:3, :3] + clock)
-    if W is None:
-        return
-    y = fix.z - prior.x[:3]
     old = state.rig_bias.get(fix.rig_id)
     if fix.ray is None:  # a constant bias (3): the floor is its prior
         N3, s3 = old if old is not None and len(old[1]) == 3 else (np.eye(3) / fix.floor, np.zeros(3))
-        N3, s3 = N3 + W, s3 + W @ y
-        state.rig_bias[fix.rig_id] = (N3, s3)
-        Cb = inv3(N3)
-        if Cb is not None:
-            state.rig_bias_est[fix.rig_id] = Cb @ s3
+        N3, s3, est, learned, solved = _learn3(N3, s3, fix.z, fix.R, fix.floor, prior.x, prior.P, clock)
+        if learned:
+            state.rig_bias[fix.rig_id] = (N3, s3)
+        if solved:
+            state.rig_bias_est[fix.rig_id] = est
         return
+    W = inv3(fix.R - fix.floor * np.eye(3) + prior.P[:3, :3] + clock)
+    if W is None:
+        return
+    y = fix.z - prior.x[:3]
     A = _bias_jacobian(fix)
     N0, s0 = old if old is not None and len(old[1]) == 6 else (_bias_prior(cfg, fix), np.zeros(6))
     AtW = A.T @ W
     state.rig_bias[fix.rig_id] = (N0 + AtW @ A, s0 + AtW @ y)
+
+
+@njit(cache=True)
+def _debias3(  # noqa: PLR0917 (numba takes no keyword-only parameters)
+        z: F64, R: F64, floor: float, N3: F64, s3: F64, common: F64, x: F64, clock_var: float, residual: float,
+) -> tuple[F64, F64, F64]:
+    """The fix less its rig's learned constant bias (information ``N3``, ``s3``; their mean
+    ``common`` kept), its covariance with the bias's and the clock's (``clock_var`` along the
+    velocity) in place of the floor's share; and that clock covariance."""
+    v = x[3:6]
+    clock = clock_var * np.outer(v, v)
+    Cb, ok = inv3_ok(N3)
+    if not ok:
+        return z, R + clock, clock
+    return z - (Cb @ s3 - common), R + Cb + ((residual - 1.0) * floor) * np.eye(3) + clock, clock
+
+
+@njit(cache=True)
+def _learn3(  # noqa: PLR0917 (numba takes no keyword-only parameters)
+        N3: F64, s3: F64, z: F64, R: F64, floor: float, x: F64, P: F64, clock: F64,
+) -> tuple[F64, F64, F64, bool, bool]:
+    """One innovation into a constant bias's information: (N3, s3, the bias solved, whether the
+    innovation's covariance inverted, whether the information did)."""
+    W, ok = inv3_ok(R - floor * np.eye(3) + P[:3, :3] + clock)
+    if not ok:
+        return N3, s3, s3, False, False
+    N3 = N3 + W
+    s3 = s3 + W @ (z - x[:3])
+    Cb, solved = inv3_ok(N3)
+    return N3, s3, Cb @ s3, True, solved
 
 
 def _common_bias(state: TrackState) -> F64:
@@ -438,16 +479,15 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
             a = across_axis(g_before.x[3:6])
             tr.pre_bounce_spin_var = float(a @ g_before.P[6:9, 6:9] @ a)
         tr.bounced = tr.bounced or bounces > 0
-        v = g.x[3:6]
-        clock = (cfg.rig_clock_std_s**2) * np.outer(v, v)
-        z, R = fix.z, fix.R + clock
         info = state.rig_bias.get(fix.rig_id) if cfg.self_calibrate and fix.floor > 0.0 else None
         if info is not None and len(info[1]) == 3:  # a constant bias: its own 3x3 information
-            Cb = inv3(info[0])
-            if Cb is not None:
-                z = fix.z - (Cb @ info[1] - _common_bias(state))
-                R = fix.R + Cb + ((cfg.rig_bias_residual - 1.0) * fix.floor) * np.eye(3) + clock
-        elif info is not None:
+            z, R, clock = _debias3(fix.z, fix.R, fix.floor, info[0], info[1], _common_bias(state), g.x,
+                                   cfg.rig_clock_std_s**2, cfg.rig_bias_residual)
+        else:
+            v = g.x[3:6]
+            clock = (cfg.rig_clock_std_s**2) * np.outer(v, v)
+            z, R = fix.z, fix.R + clock
+        if info is not None and len(info[1]) == 6:
             C = np.linalg.inv(info[0])
             A = _bias_jacobian(fix)
             R_raw = fix.R - fix.floor * np.eye(3)
@@ -546,6 +586,30 @@ class _Entry:
     before: TrackState  # the state before this fix was fused
 
 
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile every numba kernel the filter runs (or load it from numba's cache), once per process,
+    by a short bouncing flight through a throwaway :class:`Fusion` with a late fix in it: a node's
+    first detection must not wait for the compiler (~10 s cold, ~0.5 s from the cache)."""
+    global _warm  # noqa: PLW0603 (once per process)
+    if _warm:
+        return
+    _warm = True
+    fu = Fusion()
+    x = np.array([4.0, 0.0, 0.6, -8.0, 0.0, -1.0, 0.0, 0.0, 0.0])
+    R = np.diag([1e-4, 1e-4, 4e-3])
+    fixes = []
+    for k in range(40):
+        x = flow(x, 0.01, fu.model)
+        fixes.append(Fix(f"warm{k % 2}", k, 0.01 * (k + 1), x[:3].copy(), R, depth=5.0))
+    fixes[20], fixes[21] = fixes[21], fixes[20]  # one late fix: a rewind
+    for f in fixes:
+        fu.ingest(f)
+    fu.predict_plane(0.41, 0.0)
+
+
 class Fusion:
     """The stateful estimator: history, rewinds, and the readout of the state and the crossing."""
 
@@ -553,6 +617,7 @@ class Fusion:
                  cfg: TrackerConfig | None = None, limits: Limits | None = None, *,
                  rollout_step_s: float = 0.1, horizon_s: float = 4.0,
                  bounce_learning: BounceLearnConfig | None = None) -> None:
+        warm_up()
         self.rollout_step_s = rollout_step_s
         self.horizon_s = horizon_s
         self.model = model or BallModel()
