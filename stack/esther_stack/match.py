@@ -250,11 +250,26 @@ def _run_block(cfg: MatchConfig) -> tuple[dict[int, Any], float, float]:
     return m.log.trials, m.wall_s, m.harness.now
 
 
+def _die_with(parent: int) -> None:
+    """Pool initializer: the worker ends once ``parent`` has (a killed ``bench table1`` would leave
+    its workers running their blocks, at full speed, for minutes)."""
+    import os
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
 def run_blocks(cfg: MatchConfig, jobs: int, progress: Callable[[int, int], None] | None = None) -> ShardedResult:
     """The trials of ``cfg`` in blocks of BLOCK_TRIALS, ``jobs`` blocks at a time in worker processes."""
     import concurrent.futures as cf
     import dataclasses
     import multiprocessing
+    import os
 
     blocks = [dataclasses.replace(cfg, first_trial=cfg.first_trial + i,
                                   trials=min(BLOCK_TRIALS, cfg.trials - i))
@@ -268,7 +283,8 @@ def run_blocks(cfg: MatchConfig, jobs: int, progress: Callable[[int, int], None]
         results = map(_run_block, blocks)
         pool = None
     else:
-        pool = cf.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+        pool = cf.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=_die_with, initargs=(os.getpid(),))
         results = pool.map(_run_block, blocks)
     try:
         for trials, _wall, v in results:
