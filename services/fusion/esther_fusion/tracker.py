@@ -139,13 +139,25 @@ class StartSpin:
 
     def updated(self, g: Gaussian, z: F64, R: F64) -> StartSpin:
         """After the fix ``z`` (covariance R) was fused into ``g`` (the Gaussian before it)."""
-        Si = inv3(g.P[:3, :3] + R)
-        if Si is None:
-            return self
-        cz = self.cross[:3, :]  # covariance of the position with the start spin
-        gain_t = Si @ cz  # the start spin's gain, transposed
-        return replace(self, mean=self.mean + gain_t.T @ (z - g.x[:3]), P=self.P - cz.T @ gain_t,
-                       cross=self.cross - g.P[:, :3] @ gain_t)
+        mean, P, cross, ok = _start_spin_update(self.mean, self.P, self.cross, g.x, g.P, z, R)
+        return StartSpin(self.prior_mean, self.prior_cov, mean, P, cross) if ok else self
+
+    def carried(self, cross: F64) -> StartSpin:
+        """With the state's covariance with it carried along the flight to ``cross``."""
+        return StartSpin(self.prior_mean, self.prior_cov, self.mean, self.P, cross)
+
+
+@njit(cache=True)
+def _start_spin_update(  # noqa: PLR0917 (numba takes no keyword-only parameters)
+        mean: F64, P: F64, cross: F64, x: F64, Px: F64, z: F64, R: F64,
+) -> tuple[F64, F64, F64, bool]:
+    Si, ok = inv3_ok(Px[:3, :3] + R)
+    if not ok:
+        return mean, P, cross, False
+    cz = np.ascontiguousarray(cross[:3, :])  # covariance of the position with the start spin
+    gain_t = Si @ cz  # the start spin's gain, transposed
+    return (mean + gain_t.T @ (z - x[:3]), P - cz.T @ gain_t,
+            cross - np.ascontiguousarray(Px[:, :3]) @ gain_t, True)
 
 
 @dataclass
@@ -439,12 +451,13 @@ def _anchor(tr: Track, ss: StartSpin | None, cfg: TrackerConfig) -> None:
 
 
 def _heading_std(g: Gaussian) -> float:
-    vh = g.x[3:5]
-    n = float(np.linalg.norm(vh))
+    vx, vy = float(g.x[3]), float(g.x[4])
+    n = math.hypot(vx, vy)
     if n < 1e-6:
         return math.inf
-    a = np.array([-vh[1], vh[0]]) / n
-    return math.sqrt(max(float(a @ g.P[3:5, 3:5] @ a), 0.0)) / n
+    ax, ay = -vy / n, vx / n  # across the heading
+    var = ax * ax * float(g.P[3, 3]) + 2.0 * ax * ay * float(g.P[3, 4]) + ay * ay * float(g.P[4, 4])
+    return math.sqrt(max(var, 0.0)) / n
 
 
 def lost(tr: Track, t: float, g: Gaussian, cfg: TrackerConfig) -> bool:
@@ -473,7 +486,7 @@ def process(state: TrackState, fix: Fix, model: BallModel, noise: NoiseModel, cf
         g_before = tr.g
         tr.g, tr.t = g, max(tr.t, fix.stamp)
         if ss is not None and cross is not None:
-            ss = tr.start_spin = None if bounces > 0 else replace(ss, cross=cross)
+            ss = tr.start_spin = None if bounces > 0 else ss.carried(cross)
         if bounces > 0 and not tr.bounced:
             tr.pre_bounce = before
             a = across_axis(g_before.x[3:6])
