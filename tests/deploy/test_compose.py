@@ -66,6 +66,14 @@ def test_simulated_match_in_containers() -> None:
     _run(str(ROOT / "dev"), "wheelhouse")
     _run("docker", "build", "-q", "-f", "deploy/Dockerfile", "--build-arg", f"BASE={BASE}",
          "--build-arg", f"PACKAGES={PACKAGES}", "-t", IMAGE, ".", timeout=1800)
+    # The fusion's numba kernels were compiled at build: the service user loads them from the image's
+    # cache instead of compiling for ~10 s before its first fix.
+    probe = ("from esther_fusion import dynamics, ekf, tracker; tracker.warm_up(); "
+             "st = [f.stats for f in (dynamics.propagate, dynamics._advance, ekf._update, tracker._learn3)]; "
+             "print(sum(len(s.cache_hits) for s in st), sum(len(s.cache_misses) for s in st))")
+    hits, misses = map(int, _run("docker", "run", "--rm", "--network", "none", IMAGE, "python", "-c", probe,
+                                 timeout=120).stdout.split())
+    assert hits >= 4 and misses == 0, f"numba kernels at start-up: {hits} from the image's cache, {misses} compiled"
     env = dict(os.environ, ESTHER_IMAGE=IMAGE)
     compose = _compose()
     from zenoh_helpers import client, wait_for
