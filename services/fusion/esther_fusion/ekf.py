@@ -81,6 +81,7 @@ class UpdateResult:
 
 @njit(cache=True)
 def inv3_ok(S: F64) -> tuple[F64, bool]:
+    """:func:`inv3` for compiled callers: (the inverse, False if singular)."""
     a, b, c, d, e, f = S[0, 0], S[0, 1], S[0, 2], S[1, 1], S[1, 2], S[2, 2]
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
     det = a * A + b * B + c * C
