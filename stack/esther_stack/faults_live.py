@@ -36,7 +36,7 @@ from typing import Any
 from esther_shared import schemas as s
 from esther_shared.keys import Keys
 from esther_stack.faults import WITHIN_POINTS, FaultResult
-from esther_stack.match import RIG_IDS, MatchConfig, plane_x, real_time, service_plan
+from esther_stack.match import RIG_IDS, MatchConfig, compile_kernels, plane_x, real_time, service_plan
 from esther_stack.report import TrialLog
 from esther_stack.supervisor import Managed, Supervisor
 
@@ -156,6 +156,7 @@ class LiveStack:
         self._sched.start()
         self._obs = ZenohBus(BusSettings(connect=[self.endpoint], robot=self.cfg.robot), self._sched)
         self._subscribe()
+        compile_kernels(service_plan(self.cfg))
         for name, service, settings in service_plan(self.cfg):
             connect = self.rig_connect if (service == "camera_rig" and self.rig_connect) else self.endpoint
             settings = dict(settings, bus={"robot": self.cfg.robot, "connect": [connect]})

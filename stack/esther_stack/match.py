@@ -62,6 +62,20 @@ class MatchConfig:
                 + ("" if self.with_lidar else "; LiDAR off (odometry and IMU localization)"))
 
 
+def compile_kernels(plan: list[tuple[str, str, dict[str, Any]]]) -> float:
+    """Compile the fusion's numba kernels into numba's cache here, before the services of ``plan``
+    start; returns the seconds it took. On a fresh clone that takes ~10 s with the machine to
+    itself, and more than a minute inside a fusion process that shares two cores with six rigs
+    (``esther sim`` gave up on it after 60 s); from the cache, ~0.5 s."""
+    if not any(service == "fusion" for _, service, _ in plan):
+        return 0.0
+    from esther_fusion.tracker import warm_up
+
+    t0 = time.monotonic()
+    warm_up()
+    return time.monotonic() - t0
+
+
 def service_plan(cfg: MatchConfig) -> list[tuple[str, str, dict[str, Any]]]:
     """(name, service, settings) for every service of the match, rigs included."""
     bus = {"robot": cfg.robot}

@@ -19,6 +19,7 @@ from esther_stack.match import (
     BLOCK_TRIALS,
     RIG_IDS,
     MatchConfig,
+    compile_kernels,
     latency_summary,
     plane_x,
     real_time,
@@ -168,6 +169,8 @@ def sim(  # noqa: PLR0917 - typer options
         obs.subscribe(keys.mode, lambda m, k: mode_now.__setitem__(0, m))
         plan = service_plan(cfg)
         expected = {keys.alive(svc, settings.get("instance", "0")) for _, svc, settings in plan}
+        if (took := compile_kernels(plan)) > 2.0:
+            typer.echo(f"  the fusion's kernels compiled in {took:.0f} s (once per machine and version)", err=True)
         try:
             for name, service, settings in plan:  # a Ctrl-C while they start is an interruption too
                 sup.start_service(name, service, dict(settings, bus={"robot": cfg.robot, "connect": [endpoint]}))
