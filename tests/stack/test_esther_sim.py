@@ -19,10 +19,13 @@ ESTHER = [sys.executable, "-m", "esther_stack"]
 
 @pytest.mark.slow
 def test_short_match_completes_and_cleans_up(tmp_path: Path) -> None:
+    """As on a fresh machine: numba's cache empty, so the fusion's kernels are compiled first."""
     report = tmp_path / "report"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"))
     r = subprocess.run([*ESTHER, "sim", "--trials", "2", "--seed", "1", "--report", str(report)],
-                       capture_output=True, text=True, timeout=600, check=False)
+                       capture_output=True, text=True, timeout=600, check=False, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
+    assert "the fusion's kernels compiled" in r.stderr
     summary = json.loads((report / "summary.json").read_text())
     assert summary["trials"] == 2
     assert all(t["outcome"] in ("success", "hit_unsuccessful", "miss") for t in summary["per_trial"])
