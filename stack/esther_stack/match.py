@@ -124,12 +124,13 @@ def real_time(cfg: MatchConfig) -> MatchConfig:
     not the bus's delay.
     """
     cfg.overrides.setdefault("strategizer", {})["command_lead_ms"] = 120.0
-    # The arm's loop and the world's arm feedback at 250 Hz instead of the WAM's 500: half the
-    # messages of the busiest stream on a saturated machine (a stroke's setpoints are interpolated
-    # between the driver's ticks by the plant either way).
-    cfg.overrides.setdefault("sim", {})["arm_feedback_rate_hz"] = 250.0
+    # The arm's loop and the world's arm feedback at 125 Hz instead of the WAM's 500: at 250 Hz the
+    # driver's thread, sharing two cores with eleven other processes, took 140-190 of the 250
+    # feedback messages a second and fell further behind whenever the machine slowed (a stroke's
+    # setpoints are interpolated between the driver's ticks by the plant either way).
+    cfg.overrides.setdefault("sim", {})["arm_feedback_rate_hz"] = 125.0
     arm = cfg.overrides.setdefault("arm_driver", {})
-    arm["rate_hz"] = 250.0
+    arm["rate_hz"] = 125.0
     arm["backend"] = {"type": "sim", "setpoint_lead_ms": 40.0}
     # A command may arrive as late as its lead allows (the driver's default, 100 ms, refused strokes
     # that were still in time for their start).
