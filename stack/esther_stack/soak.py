@@ -10,13 +10,17 @@ every service's memory and its statistics are sampled; memory growth and rate/la
   whether a decay is a process's own demand growing or the machine's others taking the cores;
 - rates: each topic's message count from the services' statistics topics, as count/uptime between
   samples (exact, unlike a one-second window); latencies: each input's p50/p99 of its last window;
-- the machine's speed: each service's CPU per message (its statistics' counts, in and out), and their
-  median over the services, the work being the same all along.
+- the machine's speed, two ways: each service's CPU per message (its statistics' counts, in and out)
+  and their median over the services, the work being the same all along; and a probe of fixed
+  pure-Python work run by the soak at every sample, its thread's CPU time (``time.thread_time``,
+  exact, not charged by the tick), the mean of ten runs.
 
 After the warm-up, the first and the last quarter of the samples are compared: memory must grow by
 less than ``max_growth`` (10%) in every service. Unless the machine slowed (the services' median CPU
-per message up by more than 15%: in one 5-minute run every process took 1.5-2.5 times the CPU per
-message from one minute to the next, the rigs' whose work per frame is fixed included), every
+per message or the probe's median CPU up by more than 15%: in one 5-minute run every process took
+1.5-2.5 times the CPU per message from one minute to the next, the rigs' whose work per frame is
+fixed included; in CI's run of 2026-12-24 the fusion, the strategizer, the arm driver and the world
+took 11-21% more per message in the last quarter and the rigs, the median, 2-4%), every
 steady topic (periodic: its rate varies by less than 25% between samples of the first quarter;
 ball-driven topics come in bursts and are only reported) must keep at least 90% of its rate, and its
 latency (the median over the quarter of each sample's p50) may rise by at most ``latency_rise`` (25%)
@@ -99,6 +103,35 @@ def host_cpu_s() -> tuple[float, float] | None:
 
 
 MACHINE_SLOWED = 0.15  # the median moved -2% and +4% in two 5-minute runs, -20% in the hour, +50% in a run that slowed
+PROBE_RUNS = 10  # the probe's runs per sample (~25 ms of CPU every 5 s): their mean
+
+
+def _probe_work(n: int = 20_000) -> int:
+    """Fixed pure-Python work (1.2-2.9 ms here): integer arithmetic and a small dict, as a service's
+    message handling is (the rigs' numpy work slowed 2-4% where the Python services' slowed 11-21%)."""
+    acc = 0
+    seen: dict[int, int] = {}
+    for i in range(n):
+        acc += i * i % 7
+        seen[i & 255] = acc
+    return acc
+
+
+def probe_cpu_ms() -> float:
+    """The CPU time (ms, this thread's) of the fixed work: the mean of ``PROBE_RUNS`` runs.
+
+    The same work takes one of two CPU times here, 1.2-1.4 ms or 2.2-2.9 ms, on either core (pinned),
+    in runs back to back (all slow: 2.3 ms) or 10 ms apart (half and half), beside a busy core (mostly
+    fast: 1.35 ms) or beside the live match (fast 10-90% of the runs from one 2-second batch to the
+    next): the hypervisor's cores run at two speeds. The services' cost per message moves with it, and
+    their work is what the soak judges, not the cores' speed: the mean of many runs reads that speed.
+    """
+    got = []
+    for _ in range(PROBE_RUNS):
+        c0 = time.thread_time()
+        _probe_work()
+        got.append(1e3 * (time.thread_time() - c0))
+    return float(np.mean(got))
 SOAK = "soak"  # the soak's own process (the parent of every service)
 ALL = "all soak processes"
 OTHERS = "others"  # the host's busy time minus every soak process's: what else runs on the machine
@@ -115,6 +148,7 @@ class Samples:
     # "service|direction|key" -> (t, uptime_s, count, latency_p50_ms, latency_p99_ms)
     topics: dict[str, list[tuple[float, float, int, float | None, float | None]]] = field(default_factory=dict)
     trials: list[tuple[float, int]] = field(default_factory=list)
+    probe: list[tuple[float, float]] = field(default_factory=list)  # (t, the fixed work's CPU ms)
 
 
 class Trend(BaseModel):
@@ -140,7 +174,9 @@ class SoakReport(BaseModel):
     rates: list[Trend]
     latencies: list[Trend]
     machine: Trend | None = Field(default=None, description="the services' median CPU per message, last / first")
-    machine_held: bool = Field(default=True, description="not slowed by > 15%: rates and latencies judged")
+    probe: Trend | None = Field(default=None, description="the fixed work's mean CPU ms, first quarter and last")
+    machine_held: bool = Field(default=True, description="not slowed by > 15% (either measure): rates and "
+                                                         "latencies judged")
     cost: list[Trend] = Field(default_factory=list, description="each service's CPU us per message; reported")
     problems: list[str]
     passed: bool
@@ -294,11 +330,13 @@ def analyse_cost(smp: Samples, warmup_s: float) -> tuple[Trend | None, list[Tren
     warm-up and last, and the machine's change: the median over the services of last / first.
 
     The work per message is the same all along, so what moves every service's cost together is the
-    machine (a neighbour on the hypervisor, the cores' clocks). A probe of fixed work timed beside the
-    stack could not tell: at a higher priority it still read 7-75 ms for 6.4 ms of work, its wall time
-    following the load, and process CPU times are charged by the tick here (an 8 ms probe read 3-24 ms).
-    A decay in one service shows in its own rates and latencies; one shared by every service at once
-    would be read as the machine (memory is judged whatever the machine).
+    machine (a neighbour on the hypervisor, the cores' clocks). The median is the rigs' (six of eleven),
+    whose numpy work slows less than the Python services': :func:`probe_cpu_ms` reads the machine too.
+    (A probe's wall time could not: at a higher priority it still read 7-75 ms for 6.4 ms of work,
+    following the load; process CPU times are charged by the tick here, an 8 ms probe read 3-24 ms;
+    a thread's own CPU time is exact.) A decay in one service shows in its own rates and latencies;
+    one shared by every service at once would be read as the machine (memory is judged whatever the
+    machine).
     """
     span = _quarters(smp.t, warmup_s)
     if span is None:
@@ -333,6 +371,19 @@ def analyse_cost(smp: Samples, warmup_s: float) -> tuple[Trend | None, list[Tren
     return Trend(name="machine", first=1.0, last=1.0 + m, change=m, gated=False, ok=True), out
 
 
+def analyse_probe(smp: Samples, warmup_s: float) -> Trend | None:
+    """The probe's mean CPU ms over the first quarter after the warm-up and over the last."""
+    span = _quarters(smp.t, warmup_s)
+    if span is None:
+        return None
+    a, q1, q4 = span
+    first = _mean([v for t, v in smp.probe if a <= t <= q1])
+    last = _mean([v for t, v in smp.probe if t >= q4])
+    if first is None or last is None or first <= 0.0:
+        return None
+    return Trend(name="probe", first=first, last=last, change=last / first - 1.0, gated=False, ok=True)
+
+
 def sample_process(smp: Samples, name: str, pid: int, t: float) -> None:
     """One process's memory (own and shared) and CPU time at ``t`` (nothing if it is gone)."""
     mem = memory_kib(pid)
@@ -358,6 +409,7 @@ def sample_once(st: LiveStack, smp: Samples, t: float) -> None:
             smp.topics.setdefault(f"{svc}|{tp.direction}|{tp.key}", []).append(
                 (t, m.uptime_s, tp.count, tp.latency_p50_ms, tp.latency_p99_ms))
     smp.trials.append((t, st.done()))
+    smp.probe.append((t, probe_cpu_ms()))
 
 
 def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: float = 60.0,
@@ -399,9 +451,10 @@ def judge(smp: Samples, *, minutes: float, warmup_s: float, sample_s: float, tri
     cpu = analyse_cpu(smp, warmup_s)
     shared = analyse_shared(smp, warmup_s)
     machine, cost = analyse_cost(smp, warmup_s)
+    probe = analyse_probe(smp, warmup_s)
     if not memory:
         problems.append(f"too few samples after the {warmup_s:g} s warm-up to judge ({len(smp.t)} in all)")
-    held = machine is None or machine.change is None or machine.change <= MACHINE_SLOWED
+    held = all(m is None or m.change is None or m.change <= MACHINE_SLOWED for m in (machine, probe))
     if not held:
         # A slower machine lowers every rate and lengthens every latency: they are reported, not judged
         # (a faster one excuses nothing).
@@ -412,10 +465,11 @@ def judge(smp: Samples, *, minutes: float, warmup_s: float, sample_s: float, tri
     return SoakReport(
         minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, samples=len(smp.t), trials=trials,
         success_rate=success_rate, memory=memory, shared_memory=shared, cpu=cpu, cores=os.cpu_count() or 0,
-        rates=rates, latencies=lats, machine=machine, machine_held=held, cost=cost, problems=problems, passed=passed,
+        rates=rates, latencies=lats, machine=machine, probe=probe, machine_held=held, cost=cost, problems=problems,
+        passed=passed,
         criteria="after the warm-up, last quarter vs first: every service's RSS less shared memory grows < 10% "
-                 "(the soak's own: reported); unless the machine slowed (the services' median CPU per message up "
-                 "> 15%), every steady topic "
+                 "(the soak's own: reported); unless the machine slowed (the services' median CPU per message or "
+                 "a fixed probe's CPU up > 15%), every steady topic "
                  "keeps >= 90% of its rate and its latency (median of the samples' p50) rises <= 25% + 5 ms, "
                  "or the change is within chance (one-sided Mann-Whitney over the quarters' samples, p >= 0.01)",
     )
@@ -434,6 +488,7 @@ def samples_from_json(d: dict[str, Any]) -> Samples:
     smp.host = rows(d.get("host_cpu_s", []))
     smp.topics = {k: rows(v) for k, v in d["topic_samples"].items()}
     smp.trials = rows(d.get("trials_over_time", []))
+    smp.probe = rows(d.get("probe_cpu_ms", []))
     return smp
 
 
@@ -456,8 +511,14 @@ def summary_lines(r: SoakReport) -> list[str]:
             first = "  n/a" if c.first is None else f"{c.first:5.1f}"
             last = "  n/a" if c.last is None else f"{c.last:5.1f}"
             out.append(f"    {c.name:<20} {first} -> {last} %")
-    if r.machine is not None:
-        out.append(f"  machine: the services' CPU per message {pct(r.machine.change)} (median); "
+    if r.machine is not None or r.probe is not None:
+        parts = []
+        if r.machine is not None:
+            parts.append(f"the services' CPU per message {pct(r.machine.change)} (median)")
+        if r.probe is not None:
+            parts.append(f"the probe's CPU {(r.probe.first or 0):.2f} -> {(r.probe.last or 0):.2f} ms "
+                         f"{pct(r.probe.change)}")
+        out.append("  machine: " + ", ".join(parts) + "; "
                    + ("rates and latencies judged" if r.machine_held else
                       "it slowed: rates and latencies reported, not judged"))
     if r.cost:
@@ -494,4 +555,5 @@ def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
     out["topic_samples"] = dict(smp.topics)
     out["trials_over_time"] = smp.trials
     out["sample_t"] = smp.t
+    out["probe_cpu_ms"] = smp.probe  # (t, CPU ms of the fixed work)
     return out

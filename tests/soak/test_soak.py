@@ -25,11 +25,13 @@ from esther_stack.soak import (
     analyse,
     analyse_cost,
     analyse_cpu,
+    analyse_probe,
     analyse_shared,
     cpu_s,
     host_cpu_s,
     judge,
     memory_kib,
+    probe_cpu_ms,
     report_json,
     rss_kib,
     sample_process,
@@ -112,6 +114,49 @@ def test_the_machine_is_what_moves_every_service_s_cost_per_message() -> None:
     machine, cost = analyse_cost(_costs(1.0, 0.5), warmup_s=20.0)  # one service's own work per message grows
     assert machine is not None and abs(machine.change or 0.0) < 0.01
     assert next(c for c in cost if c.name == "fusion").change == pytest.approx(0.5, abs=0.05)
+
+
+def test_a_machine_that_slows_the_fixed_probe_excuses_the_rates_and_a_steady_one_does_not() -> None:
+    """A topic decaying 30% while every service's cost per message holds: judged (a decay) when the
+    probe's CPU holds too, reported when the probe's fixed work took 30% more CPU (the machine slowed)."""
+    def run(probe_slowdown: float) -> SoakReport:
+        smp = _samples(0.0, 0.3, 0.0)
+        # the fusion's CPU follows its messages: 0.3 ms each, its cost per message flat
+        counts = [sum(series[i][2] for series in smp.topics.values()) for i in range(len(smp.t))]
+        smp.cpu = {"fusion": [(t, 0.3e-3 * n) for t, n in zip(smp.t, counts, strict=True)]}
+        smp.probe = [(t, 2.5 * (probe_slowdown if i >= 20 else 1.0)) for i, t in enumerate(smp.t)]
+        return judge(smp, minutes=200 / 60, warmup_s=20.0, sample_s=5.0, trials=3, success_rate=1.0, problems=[])
+
+    held = run(1.0)
+    assert held.probe is not None and held.probe.change == pytest.approx(0.0)
+    assert held.machine_held and not held.passed
+    slowed = run(1.3)
+    assert slowed.probe is not None and slowed.probe.change == pytest.approx(0.3)
+    assert not slowed.machine_held and slowed.passed
+    assert any("probe's CPU 2.50 -> 3.25 ms" in line for line in summary_lines(slowed))
+    assert analyse_probe(Samples(), warmup_s=0.0) is None
+
+
+def test_the_probe_measures_its_own_thread_s_cpu() -> None:
+    """The probe's work costs the same CPU whether or not another thread keeps the GIL busy beside it."""
+    import threading
+
+    quiet = float(np.median([probe_cpu_ms() for _ in range(5)]))
+    assert 0.05 < quiet < 200.0
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            sum(range(1000))
+
+    th = threading.Thread(target=spin, daemon=True)
+    th.start()
+    try:
+        busy = float(np.median([probe_cpu_ms() for _ in range(5)]))
+    finally:
+        stop.set()
+        th.join()
+    assert busy < 3.0 * quiet  # the spinning thread's CPU is not counted in the probe's
 
 
 def test_rss_of_this_process() -> None:
@@ -253,6 +298,7 @@ def test_a_saved_run_is_judged_again_by_the_cli(tmp_path: Path) -> None:
     for growth, code in ((0.0, 0), (0.3, 1)):
         smp = _samples(growth, 0.0, 0.0)
         smp.cpu = _costs(1.0, 0.0).cpu
+        smp.probe = [(t, 2.5) for t in smp.t]
         report = judge(smp, minutes=200 / 60, warmup_s=20.0, sample_s=5.0, trials=3, success_rate=1.0, problems=[])
         saved = tmp_path / f"soak{code}.json"
         saved.write_text(json.dumps(report_json(report, smp)))
