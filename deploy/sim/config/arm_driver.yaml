@@ -9,4 +9,4 @@ bus:
 feedback_timeout_ms: 250.0
 max_command_delay_ms: 120.0
 max_tracking_lag_ms: 100.0
-rate_hz: 250.0
+rate_hz: 125.0

@@ -1,5 +1,5 @@
 # Written by `esther deploy sim-configs`; tests/deploy checks it matches the match's plan.
-arm_feedback_rate_hz: 250.0
+arm_feedback_rate_hz: 125.0
 bus:
   connect:
   - tcp/127.0.0.1:7447
