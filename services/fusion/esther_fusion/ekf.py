@@ -15,8 +15,6 @@ from numba import njit
 from esther_fusion.dynamics import F64, N_STATE, BallModel, deriv, process_noise, propagate, rk4, step
 
 _NO_CROSS = np.zeros((N_STATE, 0))
-H = np.zeros((3, N_STATE))
-H[0, 0] = H[1, 1] = H[2, 2] = 1.0
 
 
 @dataclass(frozen=True)
