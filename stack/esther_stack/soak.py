@@ -11,16 +11,14 @@ every service's memory and its statistics are sampled; memory growth and rate/la
 - rates: each topic's message count from the services' statistics topics, as count/uptime between
   samples (exact, unlike a one-second window); latencies: each input's p50/p99 of its last window;
 - the machine's speed, two ways: each service's CPU per message (its statistics' counts, in and out)
-  and their median over the services, the work being the same all along; and a probe of fixed
-  pure-Python work run by the soak at every sample, its thread's CPU time (``time.thread_time``,
-  exact, not charged by the tick), the mean of ten runs.
+  and their median over the services, the work being the same all along (judged); and a probe of
+  fixed pure-Python work run by the soak at every sample, its thread's CPU time (``time.thread_time``,
+  exact, not charged by the tick), the mean of ten runs (reported only: see :func:`probe_cpu_ms`).
 
 After the warm-up, the first and the last quarter of the samples are compared: memory must grow by
 less than ``max_growth`` (10%) in every service. Unless the machine slowed (the services' median CPU
-per message or the probe's median CPU up by more than 15%: in one 5-minute run every process took
-1.5-2.5 times the CPU per message from one minute to the next, the rigs' whose work per frame is
-fixed included; in CI's run of 2026-12-24 the fusion, the strategizer, the arm driver and the world
-took 11-21% more per message in the last quarter and the rigs, the median, 2-4%), every
+per message up by more than 15%: in one 5-minute run every process took 1.5-2.5 times the CPU per
+message from one minute to the next, the rigs' whose work per frame is fixed included), every
 steady topic (periodic: its rate varies by less than 25% between samples of the first quarter;
 ball-driven topics come in bursts and are only reported) must keep at least 90% of its rate, and its
 latency (the median over the quarter of each sample's p50) may rise by at most ``latency_rise`` (25%)
@@ -123,8 +121,10 @@ def probe_cpu_ms() -> float:
     The same work takes one of two CPU times here, 1.2-1.4 ms or 2.2-2.9 ms, on either core (pinned),
     in runs back to back (all slow: 2.3 ms) or 10 ms apart (half and half), beside a busy core (mostly
     fast: 1.35 ms) or beside the live match (fast 10-90% of the runs from one 2-second batch to the
-    next): the hypervisor's cores run at two speeds. The services' cost per message moves with it, and
-    their work is what the soak judges, not the cores' speed: the mean of many runs reads that speed.
+    next): the hypervisor's cores run at two speeds. It is reported, not judged: in CI's failed run of
+    2026-12-24 the Python services took 11-21% more CPU per message in the last quarter and the rigs
+    (the median) 2-4%, which a probe was to tell; but in a 5-minute run here the probe read +30% while
+    the services' median moved +2%, and in others -12% against -6.7%, -2% against -1.1%.
     """
     got = []
     for _ in range(PROBE_RUNS):
@@ -149,6 +149,7 @@ class Samples:
     topics: dict[str, list[tuple[float, float, int, float | None, float | None]]] = field(default_factory=dict)
     trials: list[tuple[float, int]] = field(default_factory=list)
     probe: list[tuple[float, float]] = field(default_factory=list)  # (t, the fixed work's CPU ms)
+    outcomes: list[tuple[int, str]] = field(default_factory=list)  # (trial, outcome) of the trials done, in order
 
 
 class Trend(BaseModel):
@@ -174,10 +175,12 @@ class SoakReport(BaseModel):
     rates: list[Trend]
     latencies: list[Trend]
     machine: Trend | None = Field(default=None, description="the services' median CPU per message, last / first")
-    probe: Trend | None = Field(default=None, description="the fixed work's mean CPU ms, first quarter and last")
-    machine_held: bool = Field(default=True, description="not slowed by > 15% (either measure): rates and "
-                                                         "latencies judged")
+    probe: Trend | None = Field(default=None, description="the fixed work's mean CPU ms, first quarter and last; "
+                                                          "reported")
+    machine_held: bool = Field(default=True, description="not slowed by > 15%: rates and latencies judged")
     cost: list[Trend] = Field(default_factory=list, description="each service's CPU us per message; reported")
+    success_by_quarter: list[float] = Field(default_factory=list, description="the success rate of each quarter of "
+                                            "the trials done, in their order; reported (play, not resources)")
     problems: list[str]
     passed: bool
     criteria: str
@@ -331,10 +334,10 @@ def analyse_cost(smp: Samples, warmup_s: float) -> tuple[Trend | None, list[Tren
 
     The work per message is the same all along, so what moves every service's cost together is the
     machine (a neighbour on the hypervisor, the cores' clocks). The median is the rigs' (six of eleven),
-    whose numpy work slows less than the Python services': :func:`probe_cpu_ms` reads the machine too.
-    (A probe's wall time could not: at a higher priority it still read 7-75 ms for 6.4 ms of work,
-    following the load; process CPU times are charged by the tick here, an 8 ms probe read 3-24 ms;
-    a thread's own CPU time is exact.) A decay in one service shows in its own rates and latencies;
+    whose numpy work slows less than the Python services'. A probe's wall time could not tell: at a
+    higher priority it still read 7-75 ms for 6.4 ms of work, following the load; process CPU times are
+    charged by the tick here (an 8 ms probe read 3-24 ms); a thread's own CPU time, exact, is reported
+    (:func:`probe_cpu_ms`) but moved without the services. A decay in one service shows in its own rates and latencies;
     one shared by every service at once would be read as the machine (memory is judged whatever the
     machine).
     """
@@ -439,8 +442,19 @@ def run_soak(minutes: float, *, seed: int = 0, sample_s: float = 5.0, warmup_s: 
             time.sleep(min(0.5, max(0.0, next_sample - (time.monotonic() - t0))))
         sample_once(st, smp, time.monotonic() - t0)
         trials, success = st.done(), st.success_rate()
+        with st.lock:
+            smp.outcomes = [(t.trial, t.outcome) for t in st.log.done()]
     return judge(smp, minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, trials=trials, success_rate=success,
                  problems=problems), smp
+
+
+def success_by_quarter(outcomes: list[tuple[int, str]]) -> list[float]:
+    """The success rate of each quarter of the trials (in trial order); empty under four trials."""
+    if len(outcomes) < 4:
+        return []
+    done = [o for _, o in sorted(outcomes)]
+    cuts = [round(k * len(done) / 4) for k in range(5)]
+    return [sum(o == "success" for o in done[a:b]) / (b - a) for a, b in itertools.pairwise(cuts)]
 
 
 def judge(smp: Samples, *, minutes: float, warmup_s: float, sample_s: float, trials: int,
@@ -454,7 +468,9 @@ def judge(smp: Samples, *, minutes: float, warmup_s: float, sample_s: float, tri
     probe = analyse_probe(smp, warmup_s)
     if not memory:
         problems.append(f"too few samples after the {warmup_s:g} s warm-up to judge ({len(smp.t)} in all)")
-    held = all(m is None or m.change is None or m.change <= MACHINE_SLOWED for m in (machine, probe))
+    # The probe is reported, not a gate: in one 5-minute run it read +30% while the services' median
+    # CPU per message moved +2% (its two speeds are its own thread's, not the services' average).
+    held = machine is None or machine.change is None or machine.change <= MACHINE_SLOWED
     if not held:
         # A slower machine lowers every rate and lengthens every latency: they are reported, not judged
         # (a faster one excuses nothing).
@@ -466,10 +482,10 @@ def judge(smp: Samples, *, minutes: float, warmup_s: float, sample_s: float, tri
         minutes=minutes, warmup_s=warmup_s, sample_s=sample_s, samples=len(smp.t), trials=trials,
         success_rate=success_rate, memory=memory, shared_memory=shared, cpu=cpu, cores=os.cpu_count() or 0,
         rates=rates, latencies=lats, machine=machine, probe=probe, machine_held=held, cost=cost, problems=problems,
-        passed=passed,
+        passed=passed, success_by_quarter=success_by_quarter(smp.outcomes),
         criteria="after the warm-up, last quarter vs first: every service's RSS less shared memory grows < 10% "
-                 "(the soak's own: reported); unless the machine slowed (the services' median CPU per message or "
-                 "a fixed probe's CPU up > 15%), every steady topic "
+                 "(the soak's own: reported); unless the machine slowed (the services' median CPU per message up "
+                 "> 15%), every steady topic "
                  "keeps >= 90% of its rate and its latency (median of the samples' p50) rises <= 25% + 5 ms, "
                  "or the change is within chance (one-sided Mann-Whitney over the quarters' samples, p >= 0.01)",
     )
@@ -489,6 +505,7 @@ def samples_from_json(d: dict[str, Any]) -> Samples:
     smp.topics = {k: rows(v) for k, v in d["topic_samples"].items()}
     smp.trials = rows(d.get("trials_over_time", []))
     smp.probe = rows(d.get("probe_cpu_ms", []))
+    smp.outcomes = [(int(n), str(o)) for n, o in d.get("outcomes", [])]
     return smp
 
 
@@ -497,7 +514,9 @@ def summary_lines(r: SoakReport) -> list[str]:
         return "   n/a" if v is None else f"{100 * v:+5.1f}%"
 
     out = [f"soak: {r.minutes:g} min, {r.samples} samples, {r.trials} trials, success "
-           + ("n/a" if r.success_rate is None else f"{100 * r.success_rate:.0f}%")]
+           + ("n/a" if r.success_rate is None else f"{100 * r.success_rate:.0f}%")
+           + ("" if not r.success_by_quarter else
+              " (by quarter of the trials: " + " ".join(f"{100 * v:.0f}%" for v in r.success_by_quarter) + ")")]
     out.append("  memory (RSS less shared memory, first -> last quarter; shared memory after it):")
     shared = {x.name: x for x in r.shared_memory}
     for m in r.memory:
@@ -517,7 +536,7 @@ def summary_lines(r: SoakReport) -> list[str]:
             parts.append(f"the services' CPU per message {pct(r.machine.change)} (median)")
         if r.probe is not None:
             parts.append(f"the probe's CPU {(r.probe.first or 0):.2f} -> {(r.probe.last or 0):.2f} ms "
-                         f"{pct(r.probe.change)}")
+                         f"{pct(r.probe.change)} (reported)")
         out.append("  machine: " + ", ".join(parts) + "; "
                    + ("rates and latencies judged" if r.machine_held else
                       "it slowed: rates and latencies reported, not judged"))
@@ -556,4 +575,5 @@ def report_json(r: SoakReport, smp: Samples) -> dict[str, Any]:
     out["trials_over_time"] = smp.trials
     out["sample_t"] = smp.t
     out["probe_cpu_ms"] = smp.probe  # (t, CPU ms of the fixed work)
+    out["outcomes"] = smp.outcomes  # (trial, outcome) in trial order
     return out

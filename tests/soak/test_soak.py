@@ -36,6 +36,7 @@ from esther_stack.soak import (
     rss_kib,
     sample_process,
     samples_from_json,
+    success_by_quarter,
     summary_lines,
 )
 
@@ -116,9 +117,9 @@ def test_the_machine_is_what_moves_every_service_s_cost_per_message() -> None:
     assert next(c for c in cost if c.name == "fusion").change == pytest.approx(0.5, abs=0.05)
 
 
-def test_a_machine_that_slows_the_fixed_probe_excuses_the_rates_and_a_steady_one_does_not() -> None:
-    """A topic decaying 30% while every service's cost per message holds: judged (a decay) when the
-    probe's CPU holds too, reported when the probe's fixed work took 30% more CPU (the machine slowed)."""
+def test_the_probe_is_reported_and_the_services_cost_is_the_gate() -> None:
+    """A topic decaying 30% while every service's cost per message holds is a decay, whatever the
+    probe read (it moved +30% in a run whose services' cost moved +2%): the probe is reported."""
     def run(probe_slowdown: float) -> SoakReport:
         smp = _samples(0.0, 0.3, 0.0)
         # the fusion's CPU follows its messages: 0.3 ms each, its cost per message flat
@@ -130,10 +131,10 @@ def test_a_machine_that_slows_the_fixed_probe_excuses_the_rates_and_a_steady_one
     held = run(1.0)
     assert held.probe is not None and held.probe.change == pytest.approx(0.0)
     assert held.machine_held and not held.passed
-    slowed = run(1.3)
-    assert slowed.probe is not None and slowed.probe.change == pytest.approx(0.3)
-    assert not slowed.machine_held and slowed.passed
-    assert any("probe's CPU 2.50 -> 3.25 ms" in line for line in summary_lines(slowed))
+    moved = run(1.3)
+    assert moved.probe is not None and moved.probe.change == pytest.approx(0.3)
+    assert moved.machine_held and not moved.passed
+    assert any("probe's CPU 2.50 -> 3.25 ms +30.0% (reported)" in line for line in summary_lines(moved))
     assert analyse_probe(Samples(), warmup_s=0.0) is None
 
 
@@ -157,6 +158,21 @@ def test_the_probe_measures_its_own_thread_s_cpu() -> None:
         stop.set()
         th.join()
     assert busy < 3.0 * quiet  # the spinning thread's CPU is not counted in the probe's
+
+
+def test_success_by_quarter_of_the_trials_is_reported_not_judged() -> None:
+    """A match that plays worse as it goes on shows it (the live soaks: 75-82% over their first 40
+    balls, 63% over 329): each quarter of the trials, in trial order; the run still passes."""
+    outcomes = [(n, "success" if n <= 10 or n % 2 else "miss") for n in range(20, 0, -1)]
+    assert success_by_quarter(outcomes) == [1.0, 1.0, 0.6, 0.4]
+    assert success_by_quarter(outcomes[:3]) == []
+    smp = _samples(0.0, 0.0, 0.0)
+    smp.outcomes = outcomes
+    r = judge(smp, minutes=200 / 60, warmup_s=20.0, sample_s=5.0, trials=20, success_rate=0.75, problems=[])
+    assert r.passed and r.success_by_quarter == [1.0, 1.0, 0.6, 0.4]
+    assert "(by quarter of the trials: 100% 100% 60% 40%)" in summary_lines(r)[0]
+    again = samples_from_json(json.loads(json.dumps(report_json(r, smp))))
+    assert again.outcomes == sorted(outcomes, reverse=True)
 
 
 def test_rss_of_this_process() -> None:
