@@ -101,6 +101,10 @@ def host_cpu_s() -> tuple[float, float] | None:
 
 
 MACHINE_SLOWED = 0.15  # the median moved -2% and +4% in two 5-minute runs, -20% in the hour, +50% in a run that slowed
+SOAK = "soak"  # the soak's own process (the parent of every service)
+ALL = "all soak processes"
+OTHERS = "others"  # the host's busy time minus every soak process's: what else runs on the machine
+HOST = "host"
 PROBE_RUNS = 10  # the probe's runs per sample (~25 ms of CPU every 5 s): their mean
 
 
@@ -132,10 +136,6 @@ def probe_cpu_ms() -> float:
         _probe_work()
         got.append(1e3 * (time.thread_time() - c0))
     return float(np.mean(got))
-SOAK = "soak"  # the soak's own process (the parent of every service)
-ALL = "all soak processes"
-OTHERS = "others"  # the host's busy time minus every soak process's: what else runs on the machine
-HOST = "host"
 
 
 @dataclass
